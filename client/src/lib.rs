@@ -1,0 +1,1 @@
+//! Thin rth clients. Placeholder until the server issue lands.

@@ -1,0 +1,203 @@
+//! `rth-models`: create, inspect and query checkpoints; label actions; parse motions.
+
+use std::io::BufRead;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use clap::{Parser, Subcommand};
+use rth_models::threads::{default_threads, model_thread_pool};
+use rth_models::{
+    init_checkpoint, load_policy_dir, ActionSpace, Frame, InitOptions, LanguageMotion, StepInput,
+    StepMode,
+};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(
+    name = "rth-models",
+    about = "RT-H policy checkpoints, labeler and offline queries"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a randomly initialized (untrained) checkpoint directory.
+    Init {
+        #[arg(long)]
+        out: PathBuf,
+        /// Architecture preset: tiny or small.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// Action space: tabletop (8 dims) or mobile (10 dims).
+        #[arg(long, default_value = "tabletop")]
+        action_space: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "rth-tiny-untrained")]
+        name: String,
+        /// Weight storage type: f32 or f16 (weights load as f32 either way).
+        #[arg(long, default_value = "f16")]
+        dtype: String,
+    },
+    /// Print a checkpoint's config.
+    Info {
+        #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
+        checkpoint: PathBuf,
+    },
+    /// Label action vectors: one JSON array per stdin line → one JSON line with the motion.
+    Label {
+        #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
+        checkpoint: PathBuf,
+    },
+    /// Parse a motion phrase into the dimensions and signs it names.
+    Parse { phrase: String },
+    /// Run one step on an image: motion query then action query (sync), or flat.
+    Query {
+        #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long)]
+        task: String,
+        /// Use this motion instead of predicting one (a correction).
+        #[arg(long)]
+        motion: Option<String>,
+        /// Also list the top-k motions by beam search.
+        #[arg(long, default_value_t = 0)]
+        top_k: usize,
+        #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
+        threads: usize,
+    },
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Init {
+            out,
+            preset,
+            action_space,
+            seed,
+            name,
+            dtype,
+        } => {
+            let action_space = match action_space.as_str() {
+                "tabletop" => ActionSpace::tabletop(),
+                "mobile" => ActionSpace::mobile_manipulator(),
+                other => bail!("unknown action space {other:?}; use tabletop or mobile"),
+            };
+            let storage = match dtype.as_str() {
+                "f32" => DType::F32,
+                "f16" => DType::F16,
+                other => bail!("unknown dtype {other:?}; use f32 or f16"),
+            };
+            let cfg = init_checkpoint(
+                &out,
+                &InitOptions {
+                    name,
+                    preset,
+                    action_space,
+                    seed,
+                    storage,
+                },
+            )?;
+            eprintln!(
+                "wrote UNTRAINED checkpoint {} to {} (vocab {}, width {})",
+                cfg.name,
+                out.display(),
+                cfg.architecture.vocab_size,
+                cfg.architecture.width
+            );
+        }
+        Command::Info { checkpoint } => {
+            let policy = load_policy_dir(&checkpoint, &Device::Cpu)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            println!("{}", policy.config.to_json());
+        }
+        Command::Label { checkpoint } => {
+            let policy = load_policy_dir(&checkpoint, &Device::Cpu)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            for (n, line) in std::io::stdin().lock().lines().enumerate() {
+                let line = line?;
+                if line.trim().is_empty() {
+                    continue;
+                }
+                let action: Vec<f32> = serde_json::from_str(&line)
+                    .with_context(|| format!("line {}: expected a JSON array of numbers", n + 1))?;
+                let motion = policy
+                    .labeler
+                    .label(&action)
+                    .with_context(|| format!("line {}", n + 1))?;
+                println!("{}", json!({"motion": motion.to_string()}));
+            }
+        }
+        Command::Parse { phrase } => {
+            let motion = LanguageMotion::parse(&phrase)?;
+            let parts: Vec<_> = motion
+                .components
+                .iter()
+                .map(|c| json!({"dim": c.dim.name(), "sign": if c.positive { 1 } else { -1 }}))
+                .collect();
+            println!(
+                "{}",
+                json!({"motion": motion.to_string(), "components": parts})
+            );
+        }
+        Command::Query {
+            checkpoint,
+            image,
+            task,
+            motion,
+            top_k,
+            threads,
+        } => {
+            let pool = model_thread_pool(threads)?;
+            let policy = load_policy_dir(&checkpoint, &Device::Cpu)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            let bytes =
+                std::fs::read(&image).with_context(|| format!("reading {}", image.display()))?;
+            let out = pool.install(|| -> Result<serde_json::Value> {
+                let images = policy.encode_frames(&[Frame::Encoded(&bytes)])?;
+                let input = StepInput {
+                    image: &images[0],
+                    task: &task,
+                    previous_motion: motion.as_deref(),
+                };
+                let mode = if motion.is_some() {
+                    StepMode::Async
+                } else {
+                    StepMode::Sync
+                };
+                let step = policy.step(&[input], mode)?.remove(0);
+                let names = policy.actions.space().names();
+                let action: serde_json::Map<_, _> = names
+                    .iter()
+                    .zip(&step.action)
+                    .map(|(n, v)| (n.to_string(), json!(v)))
+                    .collect();
+                let mut out = json!({
+                    "checkpoint": policy.config.name,
+                    "trained": policy.config.trained,
+                    "motion_used": step.motion_used,
+                    "predicted_motion": step.predicted_motion,
+                    "action": action,
+                    "action_tokens": step.bins,
+                });
+                if top_k > 0 {
+                    let ranked = policy.top_motions(&images[0], &task, top_k.max(4), top_k)?;
+                    out["top_motions"] = ranked
+                        .iter()
+                        .map(|r| json!({"motion": r.motion, "log_prob": r.log_prob}))
+                        .collect();
+                }
+                Ok(out)
+            })?;
+            println!("{}", serde_json::to_string_pretty(&out)?);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,305 @@
+//! Checkpoint directories: `config.json`, `model.safetensors`, `tokenizer.json`.
+//! Loading checks each file and names what is wrong; [`init_checkpoint`] writes
+//! a randomly initialized (untrained) checkpoint.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+
+use crate::action::ActionSpace;
+use crate::config::{ArchConfig, CheckpointConfig, ImageNormalization};
+use crate::error::{ModelError, Result};
+use crate::model::RthModel;
+use crate::motion::LabelerConfig;
+use crate::nn::Kernels;
+use crate::policy::Policy;
+use crate::vocab::{build_tokenizer_json, PolicyTokenizer};
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+
+/// The three files of a checkpoint, in memory (read from a directory or embedded).
+#[derive(Debug, Clone)]
+pub struct CheckpointFiles {
+    pub config: Vec<u8>,
+    pub weights: Vec<u8>,
+    pub tokenizer: Vec<u8>,
+}
+
+impl CheckpointFiles {
+    pub fn read_dir(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(ModelError::Checkpoint(format!(
+                "{} is not a checkpoint directory",
+                dir.display()
+            )));
+        }
+        let read = |file: &'static str| -> Result<Vec<u8>> {
+            let path = dir.join(file);
+            match std::fs::read(&path) {
+                Ok(bytes) => Ok(bytes),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                    Err(ModelError::MissingFile {
+                        path: dir.to_path_buf(),
+                        file,
+                    })
+                }
+                Err(source) => Err(ModelError::Io { path, source }),
+            }
+        };
+        Ok(Self {
+            config: read(CONFIG_FILE)?,
+            weights: read(WEIGHTS_FILE)?,
+            tokenizer: read(TOKENIZER_FILE)?,
+        })
+    }
+}
+
+/// Loaded tensors that remember which names the model asked for, so tensors
+/// the architecture does not use are reported instead of silently ignored.
+struct TrackedTensors {
+    tensors: HashMap<String, Tensor>,
+    used: Mutex<HashSet<String>>,
+}
+
+#[derive(Clone)]
+struct TrackedBackend(Arc<TrackedTensors>);
+
+impl SimpleBackend for TrackedBackend {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let tensor = self.get_unchecked(name, dtype, dev)?;
+        if tensor.shape() != &s {
+            candle_core::bail!(
+                "tensor {name} has shape {:?}, the config's architecture needs {:?}",
+                tensor.dims(),
+                s.dims()
+            );
+        }
+        Ok(tensor)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let Some(t) = self.0.tensors.get(name) else {
+            candle_core::bail!("tensor {name} is missing");
+        };
+        self.0
+            .used
+            .lock()
+            .expect("not poisoned")
+            .insert(name.to_string());
+        t.to_device(dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.0.tensors.contains_key(name)
+    }
+}
+
+/// Loads a checkpoint for inference.
+pub fn load_policy(files: &CheckpointFiles, device: &Device) -> Result<Policy> {
+    load_with_kernels(files, device, Kernels::Fused)
+}
+
+pub fn load_policy_dir(dir: &Path, device: &Device) -> Result<Policy> {
+    load_policy(&CheckpointFiles::read_dir(dir)?, device)
+}
+
+/// Loads a checkpoint with the chosen kernels (`Differentiable` for training).
+pub fn load_with_kernels(
+    files: &CheckpointFiles,
+    device: &Device,
+    kernels: Kernels,
+) -> Result<Policy> {
+    let text = std::str::from_utf8(&files.config)
+        .map_err(|_| ModelError::InvalidConfig("config.json is not UTF-8".into()))?;
+    let config = CheckpointConfig::from_json(text)?;
+    let tokenizer = PolicyTokenizer::from_bytes(&files.tokenizer, config.action_space.bins)?;
+    if tokenizer.vocab_size() != config.architecture.vocab_size {
+        return Err(ModelError::Checkpoint(format!(
+            "config.json says architecture.vocab_size = {}, but tokenizer.json has {} tokens",
+            config.architecture.vocab_size,
+            tokenizer.vocab_size()
+        )));
+    }
+    let tensors = candle_core::safetensors::load_buffer(&files.weights, device)
+        .map_err(|e| ModelError::Checkpoint(format!("model.safetensors does not parse: {e}")))?;
+    let tracked = Arc::new(TrackedTensors {
+        tensors,
+        used: Mutex::new(HashSet::new()),
+    });
+    let vb = VarBuilder::from_backend(
+        Box::new(TrackedBackend(tracked.clone())),
+        DType::F32,
+        device.clone(),
+    );
+    let model = RthModel::new(&config.architecture, vb, kernels).map_err(|e| {
+        ModelError::Checkpoint(format!(
+            "model.safetensors does not match config.json: {}",
+            first_line(&e.to_string())
+        ))
+    })?;
+    let used = tracked.used.lock().expect("not poisoned");
+    let mut unused: Vec<&String> = tracked
+        .tensors
+        .keys()
+        .filter(|k| !used.contains(*k))
+        .collect();
+    if !unused.is_empty() {
+        unused.sort();
+        return Err(ModelError::Checkpoint(format!(
+            "model.safetensors has tensors the config.json architecture does not use: {}",
+            unused
+                .iter()
+                .take(5)
+                .map(|s| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    Policy::new(config, tokenizer, model)
+}
+
+fn first_line(s: &str) -> &str {
+    s.lines().next().unwrap_or(s)
+}
+
+/// Creates tensors from their init hints with a seeded generator and keeps them for saving.
+struct InitState {
+    rng: Mutex<StdRng>,
+    created: Mutex<HashMap<String, Tensor>>,
+}
+
+#[derive(Clone)]
+struct SeededInit(Arc<InitState>);
+
+impl SimpleBackend for SeededInit {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        init: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        if let Some(t) = self.0.created.lock().expect("not poisoned").get(name) {
+            return Ok(t.clone());
+        }
+        let n = s.elem_count();
+        let mut rng = self.0.rng.lock().expect("not poisoned");
+        let values: Vec<f32> = match init {
+            Init::Const(c) => vec![c as f32; n],
+            Init::Randn { mean, stdev } => (0..n)
+                .map(|_| (mean + stdev * standard_normal(&mut rng)) as f32)
+                .collect(),
+            Init::Uniform { lo, up } => (0..n).map(|_| rng.random_range(lo..up) as f32).collect(),
+            Init::Kaiming { .. } => candle_core::bail!("Kaiming init is not used by rth models"),
+        };
+        let t = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
+        self.0
+            .created
+            .lock()
+            .expect("not poisoned")
+            .insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("tensor {name} requested without a shape during init")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        false
+    }
+}
+
+/// Box–Muller: one draw from N(0, 1).
+fn standard_normal(rng: &mut StdRng) -> f64 {
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+/// What `init_checkpoint` should write.
+#[derive(Debug, Clone)]
+pub struct InitOptions {
+    pub name: String,
+    /// Architecture preset: `tiny` or `small`.
+    pub preset: String,
+    pub action_space: ActionSpace,
+    pub seed: u64,
+    /// Storage type of the weights file; they load as f32 either way.
+    pub storage: DType,
+}
+
+/// Writes a randomly initialized checkpoint, marked `trained: false`.
+pub fn init_checkpoint(dir: &Path, opts: &InitOptions) -> Result<CheckpointConfig> {
+    if !matches!(opts.storage, DType::F32 | DType::F16 | DType::BF16) {
+        return Err(ModelError::InvalidConfig(format!(
+            "weights can be stored as f32, f16 or bf16, not {:?}",
+            opts.storage
+        )));
+    }
+    let tokenizer_json = build_tokenizer_json(opts.action_space.bins);
+    let tokenizer = PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), opts.action_space.bins)?;
+    let architecture =
+        ArchConfig::by_name(&opts.preset, tokenizer.vocab_size()).ok_or_else(|| {
+            ModelError::InvalidConfig(format!(
+                "unknown preset {:?}; use tiny or small",
+                opts.preset
+            ))
+        })?;
+    let config = CheckpointConfig {
+        name: opts.name.clone(),
+        trained: false,
+        training: format!(
+            "UNTRAINED: randomly initialized by `rth-models init --preset {} --seed {}`; its motions and actions are meaningless",
+            opts.preset, opts.seed
+        ),
+        architecture,
+        image: ImageNormalization::default(),
+        labeler: LabelerConfig::for_space(&opts.action_space),
+        action_space: opts.action_space.clone(),
+        prompts: Default::default(),
+        max_motion_tokens: 10,
+    };
+    config.validate()?;
+    let init = SeededInit(Arc::new(InitState {
+        rng: Mutex::new(StdRng::seed_from_u64(opts.seed)),
+        created: Mutex::new(HashMap::new()),
+    }));
+    let vb = VarBuilder::from_backend(Box::new(init.clone()), DType::F32, Device::Cpu);
+    RthModel::new(&config.architecture, vb, Kernels::Fused)?;
+    let tensors: HashMap<String, Tensor> = init
+        .0
+        .created
+        .lock()
+        .expect("not poisoned")
+        .iter()
+        .map(|(k, t)| Ok((k.clone(), t.to_dtype(opts.storage)?)))
+        .collect::<candle_core::Result<_>>()?;
+    std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let write = |file: &str, bytes: &[u8]| -> Result<()> {
+        let path: PathBuf = dir.join(file);
+        std::fs::write(&path, bytes).map_err(|source| ModelError::Io { path, source })
+    };
+    write(CONFIG_FILE, config.to_json().as_bytes())?;
+    write(TOKENIZER_FILE, tokenizer.to_json()?.as_bytes())?;
+    candle_core::safetensors::save(&tensors, dir.join(WEIGHTS_FILE))?;
+    Ok(config)
+}

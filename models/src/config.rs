@@ -1,0 +1,246 @@
+//! `config.json` of a checkpoint: architecture sizes, image preprocessing,
+//! action space, labeler thresholds, prompts, and whether it was ever trained.
+
+use serde::{Deserialize, Serialize};
+
+use crate::action::ActionSpace;
+use crate::error::{ModelError, Result};
+use crate::motion::{LabelerConfig, MotionLabeler};
+use crate::prompts::PromptTemplates;
+
+/// Sizes of the ViT and the encoder-decoder transformer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ArchConfig {
+    /// Square input size in pixels after resizing.
+    pub image_size: usize,
+    pub patch_size: usize,
+    /// Model width, shared by the ViT and the encoder-decoder.
+    pub width: usize,
+    pub heads: usize,
+    pub mlp_dim: usize,
+    pub vit_layers: usize,
+    pub encoder_layers: usize,
+    pub decoder_layers: usize,
+    pub vocab_size: usize,
+    /// Longest prompt, in tokens, the encoder has positions for.
+    pub max_prompt_len: usize,
+    /// Longest output, in tokens including the start token, the decoder has positions for.
+    pub max_decode_len: usize,
+    pub layer_norm_eps: f64,
+}
+
+impl ArchConfig {
+    /// The committed default: 96 px frames in 64 patches, width 128.
+    pub fn tiny(vocab_size: usize) -> Self {
+        Self {
+            image_size: 96,
+            patch_size: 12,
+            width: 128,
+            heads: 4,
+            mlp_dim: 512,
+            vit_layers: 3,
+            encoder_layers: 2,
+            decoder_layers: 2,
+            vocab_size,
+            max_prompt_len: 48,
+            max_decode_len: 16,
+            layer_norm_eps: 1e-5,
+        }
+    }
+
+    /// STACK-NOTES' measured model: 96 px, width 192, 4 ViT layers, 3+3 encoder-decoder.
+    pub fn small(vocab_size: usize) -> Self {
+        Self {
+            width: 192,
+            heads: 4,
+            mlp_dim: 768,
+            vit_layers: 4,
+            encoder_layers: 3,
+            decoder_layers: 3,
+            ..Self::tiny(vocab_size)
+        }
+    }
+
+    pub fn by_name(preset: &str, vocab_size: usize) -> Option<Self> {
+        match preset {
+            "tiny" => Some(Self::tiny(vocab_size)),
+            "small" => Some(Self::small(vocab_size)),
+            _ => None,
+        }
+    }
+
+    pub fn image_tokens(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.width / self.heads
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ModelError::InvalidConfig(m));
+        let positive = [
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("width", self.width),
+            ("heads", self.heads),
+            ("mlp_dim", self.mlp_dim),
+            ("vit_layers", self.vit_layers),
+            ("encoder_layers", self.encoder_layers),
+            ("decoder_layers", self.decoder_layers),
+            ("vocab_size", self.vocab_size),
+            ("max_prompt_len", self.max_prompt_len),
+            ("max_decode_len", self.max_decode_len),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                return bad(format!("architecture.{name} must be > 0"));
+            }
+        }
+        if self.image_size % self.patch_size != 0 {
+            return bad(format!(
+                "architecture.image_size {} is not a multiple of patch_size {}",
+                self.image_size, self.patch_size
+            ));
+        }
+        if self.width % self.heads != 0 {
+            return bad(format!(
+                "architecture.width {} is not a multiple of heads {}",
+                self.width, self.heads
+            ));
+        }
+        if self.image_size > 1024 {
+            return bad("architecture.image_size must be <= 1024".into());
+        }
+        if !(self.layer_norm_eps > 0.0 && self.layer_norm_eps < 1.0) {
+            return bad("architecture.layer_norm_eps must be in (0, 1)".into());
+        }
+        Ok(())
+    }
+}
+
+/// Per-channel normalization applied after scaling pixels to [0, 1].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageNormalization {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Default for ImageNormalization {
+    fn default() -> Self {
+        Self {
+            mean: [0.5, 0.5, 0.5],
+            std: [0.5, 0.5, 0.5],
+        }
+    }
+}
+
+/// Everything in `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointConfig {
+    pub name: String,
+    /// False for a randomly initialized checkpoint: its outputs mean nothing.
+    pub trained: bool,
+    /// What the weights were trained on, or how they were initialized.
+    pub training: String,
+    pub architecture: ArchConfig,
+    pub image: ImageNormalization,
+    pub action_space: ActionSpace,
+    pub labeler: LabelerConfig,
+    pub prompts: PromptTemplates,
+    /// Longest motion phrase, in tokens, a motion query may generate.
+    pub max_motion_tokens: usize,
+}
+
+impl CheckpointConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ModelError::InvalidConfig(m));
+        if self.name.trim().is_empty() {
+            return bad("name is empty".into());
+        }
+        self.architecture.validate()?;
+        self.action_space.validate()?;
+        MotionLabeler::new(&self.action_space, &self.labeler)?;
+        self.prompts.validate()?;
+        for (i, (m, s)) in self.image.mean.iter().zip(&self.image.std).enumerate() {
+            if !m.is_finite() || !(s.is_finite() && *s > 0.0) {
+                return bad(format!(
+                    "image: channel {i} needs a finite mean and a std > 0"
+                ));
+            }
+        }
+        // The decoder's first position holds the start token.
+        let room = self.architecture.max_decode_len - 1;
+        if self.action_space.len() > room {
+            return bad(format!(
+                "action_space has {} dimensions but the decoder has room for {room} output tokens",
+                self.action_space.len()
+            ));
+        }
+        if self.max_motion_tokens == 0 || self.max_motion_tokens > room {
+            return bad(format!(
+                "max_motion_tokens is {}, must be in 1..={room}",
+                self.max_motion_tokens
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn from_json(text: &str) -> Result<Self> {
+        let cfg: Self = serde_json::from_str(text)
+            .map_err(|e| ModelError::InvalidConfig(format!("config.json: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("config serializes")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> CheckpointConfig {
+        let space = ActionSpace::tabletop();
+        CheckpointConfig {
+            name: "t".into(),
+            trained: false,
+            training: "none".into(),
+            architecture: ArchConfig::tiny(300),
+            image: Default::default(),
+            labeler: LabelerConfig::for_space(&space),
+            action_space: space,
+            prompts: Default::default(),
+            max_motion_tokens: 10,
+        }
+    }
+
+    #[test]
+    fn json_roundtrip() {
+        let c = cfg();
+        assert_eq!(CheckpointConfig::from_json(&c.to_json()).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_configs_name_the_field() {
+        let mut c = cfg();
+        c.architecture.heads = 3;
+        assert!(c.validate().unwrap_err().to_string().contains("heads"));
+        let mut c = cfg();
+        c.max_motion_tokens = 40;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("max_motion_tokens"));
+        let mut c = cfg();
+        c.image.std[1] = 0.0;
+        assert!(c.validate().unwrap_err().to_string().contains("channel 1"));
+        let err = CheckpointConfig::from_json("{\"name\": 3}")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("config.json"), "{err}");
+    }
+}

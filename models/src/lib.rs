@@ -1,0 +1,45 @@
+//! `rth-models`: the RT-H policy with no networking.
+//!
+//! - [`action`]: the action space and the 256-bin [`ActionTokenizer`].
+//! - [`motion`]: language motions — the automated [`MotionLabeler`] and the phrase parser.
+//! - [`prompts`]: the motion and action query prompts.
+//! - [`model`]: ViT + encoder-decoder on candle, split into `encode_images`
+//!   (a shared [`ImageState`] per frame), `prefill` and `decode_step` so a
+//!   scheduler can batch queries across robots.
+//! - [`decoding`]: constrained greedy decoding with continuous batching, and beam search.
+//! - [`checkpoint`]: checkpoint directories (`config.json`, `model.safetensors`,
+//!   `tokenizer.json`), loading with named errors, and `init` of untrained ones.
+//! - [`policy`]: a loaded checkpoint with the querying modes (flat, sync, async).
+//! - [`image_input`]: JPEG/PNG/raw frames to normalized tensors.
+
+pub mod action;
+pub mod checkpoint;
+pub mod config;
+pub mod decoding;
+pub mod error;
+pub mod image_input;
+pub mod model;
+pub mod motion;
+pub mod nn;
+pub mod policy;
+pub mod prompts;
+pub mod stats;
+pub mod threads;
+pub mod vocab;
+
+pub use action::{ActionDim, ActionSpace, ActionTokenizer, DimKind};
+pub use checkpoint::{init_checkpoint, load_policy, load_policy_dir, CheckpointFiles, InitOptions};
+pub use config::{ArchConfig, CheckpointConfig};
+pub use decoding::{Constraints, Finished, GreedyBatch, QueryKind};
+pub use error::{ModelError, Result};
+pub use image_input::Frame;
+pub use model::{DecodeBatch, ImageState, PrefillItem, PrefilledQuery, RthModel};
+pub use motion::{LanguageMotion, MotionLabeler};
+pub use policy::{Policy, StepInput, StepMode, StepOutput};
+pub use stats::StatsSnapshot;
+
+/// Where the committed default checkpoint lives, relative to this crate.
+pub const DEFAULT_CHECKPOINT_DIR: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/checkpoints/rth-tiny-untrained"
+);

@@ -1,0 +1,723 @@
+//! The RT-H policy network at small size, in the shape of PaLI-X: a ViT turns
+//! a frame into image tokens; an encoder reads `[image tokens; prompt tokens]`
+//! and a decoder generates output tokens with cross-attention.
+//!
+//! The encoder uses a prefix mask: image positions attend only to image
+//! positions, prompt positions attend to everything. So a frame's image work
+//! (ViT, image positions of the encoder, their cross-attention keys/values) is
+//! independent of the prompt and is computed once, by [`RthModel::encode_images`],
+//! into an [`ImageState`] that all queries about that frame share. Then
+//! [`RthModel::prefill`] runs only prompt positions, and
+//! [`RthModel::decode_step`] advances any set of sequences in a [`DecodeBatch`],
+//! which sequences can join and leave between steps.
+
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::ArchConfig;
+use crate::error::{ModelError, Result};
+use crate::nn::{
+    additive_mask, attention, embedding_table, lookup, merge_heads, split_heads, Kernels,
+    LayerNorm, Linear, Mlp,
+};
+use crate::stats::{ModelStats, StatsSnapshot};
+
+/// Keys and values of one attention layer, each `[B, H, T, Dh]`.
+pub type KeyValues = (Tensor, Tensor);
+
+struct SelfAttention {
+    qkv: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl SelfAttention {
+    fn new(vb: VarBuilder, width: usize, heads: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            qkv: Linear::new(vb.pp("qkv"), width, 3 * width)?,
+            out: Linear::new(vb.pp("out"), width, width)?,
+            heads,
+        })
+    }
+
+    fn project(&self, h: &Tensor) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+        let width = h.dim(2)?;
+        let qkv = self.qkv.forward(h)?;
+        let part = |i: usize| split_heads(&qkv.narrow(2, i * width, width)?, self.heads);
+        Ok((part(0)?, part(1)?, part(2)?))
+    }
+}
+
+/// Pre-LN transformer block used by the ViT and the encoder. Queries attend to
+/// `[prefix keys; own keys]`; returns the new activations and the own keys/values.
+struct EncoderBlock {
+    norm1: LayerNorm,
+    attn: SelfAttention,
+    norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl EncoderBlock {
+    fn new(vb: VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Self> {
+        let (w, eps) = (cfg.width, cfg.layer_norm_eps);
+        Ok(Self {
+            norm1: LayerNorm::new(vb.pp("norm1"), w, eps)?,
+            attn: SelfAttention::new(vb.pp("attn"), w, cfg.heads)?,
+            norm2: LayerNorm::new(vb.pp("norm2"), w, eps)?,
+            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim)?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        prefix: Option<&KeyValues>,
+        mask: Option<&Tensor>,
+        kernels: Kernels,
+    ) -> candle_core::Result<(Tensor, KeyValues)> {
+        let (q, k, v) = self.attn.project(&self.norm1.forward(x, kernels)?)?;
+        let (keys, values) = match prefix {
+            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+            None => (k.clone(), v.clone()),
+        };
+        let a = merge_heads(&attention(&q, &keys, &values, mask, kernels)?)?;
+        let x = (x + self.attn.out.forward(&a)?)?;
+        let x = (&x + self.mlp.forward(&self.norm2.forward(&x, kernels)?)?)?;
+        Ok((x, (k, v)))
+    }
+}
+
+struct DecoderBlock {
+    norm1: LayerNorm,
+    self_attn: SelfAttention,
+    norm2: LayerNorm,
+    cross_q: Linear,
+    cross_kv: Linear,
+    cross_out: Linear,
+    norm3: LayerNorm,
+    mlp: Mlp,
+    heads: usize,
+}
+
+impl DecoderBlock {
+    fn new(vb: VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Self> {
+        let (w, eps) = (cfg.width, cfg.layer_norm_eps);
+        Ok(Self {
+            norm1: LayerNorm::new(vb.pp("norm1"), w, eps)?,
+            self_attn: SelfAttention::new(vb.pp("self_attn"), w, cfg.heads)?,
+            norm2: LayerNorm::new(vb.pp("norm2"), w, eps)?,
+            cross_q: Linear::new(vb.pp("cross_attn.q"), w, w)?,
+            cross_kv: Linear::new(vb.pp("cross_attn.kv"), w, 2 * w)?,
+            cross_out: Linear::new(vb.pp("cross_attn.out"), w, w)?,
+            norm3: LayerNorm::new(vb.pp("norm3"), w, eps)?,
+            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim)?,
+            heads: cfg.heads,
+        })
+    }
+
+    /// Cross-attention keys/values of encoder outputs `[B, M, D]`.
+    fn cross_keys_values(&self, enc: &Tensor) -> candle_core::Result<KeyValues> {
+        let width = enc.dim(2)?;
+        let kv = self.cross_kv.forward(enc)?;
+        Ok((
+            split_heads(&kv.narrow(2, 0, width)?, self.heads)?,
+            split_heads(&kv.narrow(2, width, width)?, self.heads)?,
+        ))
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        past: Option<&KeyValues>,
+        self_mask: &Tensor,
+        cross: &KeyValues,
+        cross_mask: &Tensor,
+        kernels: Kernels,
+    ) -> candle_core::Result<(Tensor, KeyValues)> {
+        let (q, k, v) = self.self_attn.project(&self.norm1.forward(x, kernels)?)?;
+        let (keys, values) = match past {
+            Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+            None => (k, v),
+        };
+        let a = merge_heads(&attention(&q, &keys, &values, Some(self_mask), kernels)?)?;
+        let x = (x + self.self_attn.out.forward(&a)?)?;
+        let q = split_heads(
+            &self.cross_q.forward(&self.norm2.forward(&x, kernels)?)?,
+            self.heads,
+        )?;
+        let a = merge_heads(&attention(
+            &q,
+            &cross.0,
+            &cross.1,
+            Some(cross_mask),
+            kernels,
+        )?)?;
+        let x = (&x + self.cross_out.forward(&a)?)?;
+        let x = (&x + self.mlp.forward(&self.norm3.forward(&x, kernels)?)?)?;
+        Ok((x, (keys, values)))
+    }
+}
+
+/// A frame's prompt-independent work, shared by every query about that frame:
+/// per encoder layer the keys/values of the image positions, and per decoder
+/// layer the cross-attention keys/values of the image positions. Each `[1, H, N, Dh]`.
+pub struct ImageState {
+    encoder_kv: Vec<KeyValues>,
+    cross_kv: Vec<KeyValues>,
+}
+
+impl ImageState {
+    pub fn image_tokens(&self) -> usize {
+        self.encoder_kv[0].0.dim(2).expect("rank 4")
+    }
+}
+
+/// A query after prefill: its frame's shared state plus the cross-attention
+/// keys/values of its own prompt positions (`[1, H, P, Dh]` per decoder layer).
+pub struct PrefilledQuery {
+    pub image: Arc<ImageState>,
+    prompt_cross_kv: Vec<KeyValues>,
+    pub prompt_len: usize,
+}
+
+impl PrefilledQuery {
+    fn cross_len(&self) -> usize {
+        self.image.image_tokens() + self.prompt_len
+    }
+}
+
+/// One query to prefill: a prompt over a frame's image state.
+pub struct PrefillItem<'a> {
+    pub image: &'a Arc<ImageState>,
+    pub prompt: &'a [u32],
+}
+
+struct DecodeRow {
+    query: Arc<PrefilledQuery>,
+    /// Self-attention columns before this one belong to rows that came earlier.
+    first_column: usize,
+    /// Tokens this row has fed to the decoder so far.
+    position: usize,
+}
+
+/// Sequences being decoded together. Rows may join ([`DecodeBatch::join`])
+/// and leave ([`DecodeBatch::retain`]) between steps; each has its own
+/// self-attention history and length. All rows' cached keys/values live in one
+/// `[B, H, C, Dh]` tensor per layer, and each row masks the columns written
+/// before it joined, so a step costs the same few ops at any batch size.
+pub struct DecodeBatch {
+    rows: Vec<DecodeRow>,
+    self_kv: Vec<Option<KeyValues>>,
+    columns: usize,
+    cross: Option<(Vec<KeyValues>, Tensor)>,
+    heads: usize,
+    head_dim: usize,
+    device: Device,
+}
+
+impl DecodeBatch {
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Tokens row `i` has decoded so far (its position in the decoder).
+    pub fn position(&self, row: usize) -> usize {
+        self.rows[row].position
+    }
+
+    /// Adds a freshly prefilled query as the last row; returns its index.
+    pub fn join(&mut self, query: Arc<PrefilledQuery>) -> Result<usize> {
+        if self.columns > 0 {
+            for kv in self.self_kv.iter_mut() {
+                let (k, v) = kv.as_ref().expect("columns > 0 means a cache");
+                let zeros = Tensor::zeros(
+                    (1, self.heads, self.columns, self.head_dim),
+                    DType::F32,
+                    &self.device,
+                )?;
+                *kv = Some((Tensor::cat(&[k, &zeros], 0)?, Tensor::cat(&[v, &zeros], 0)?));
+            }
+        }
+        self.rows.push(DecodeRow {
+            query,
+            first_column: self.columns,
+            position: 0,
+        });
+        self.cross = None;
+        Ok(self.rows.len() - 1)
+    }
+
+    /// Keeps the rows at `indices`, in that order; an index may repeat (beam
+    /// search forks a row that way). Columns no remaining row can see are dropped.
+    pub fn retain(&mut self, indices: &[usize]) -> Result<()> {
+        if let Some(&bad) = indices.iter().find(|&&i| i >= self.rows.len()) {
+            return Err(ModelError::InvalidPrompt(format!(
+                "row {bad} is not in a batch of {}",
+                self.rows.len()
+            )));
+        }
+        let rows: Vec<DecodeRow> = indices
+            .iter()
+            .map(|&i| {
+                let r = &self.rows[i];
+                DecodeRow {
+                    query: r.query.clone(),
+                    first_column: r.first_column,
+                    position: r.position,
+                }
+            })
+            .collect();
+        self.rows = rows;
+        if self.rows.is_empty() {
+            self.self_kv.iter_mut().for_each(|kv| *kv = None);
+            self.columns = 0;
+            self.cross = None;
+            return Ok(());
+        }
+        let drop = self.rows.iter().map(|r| r.first_column).min().unwrap_or(0);
+        let ids = Tensor::new(
+            indices.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+            &self.device,
+        )?;
+        let keep = self.columns - drop;
+        for kv in self.self_kv.iter_mut() {
+            if let Some((k, v)) = kv.as_ref() {
+                let k = k.index_select(&ids, 0)?.narrow(2, drop, keep)?;
+                let v = v.index_select(&ids, 0)?.narrow(2, drop, keep)?;
+                *kv = if keep == 0 { None } else { Some((k, v)) };
+            }
+        }
+        self.columns = keep;
+        for r in self.rows.iter_mut() {
+            r.first_column -= drop;
+        }
+        if let Some((cross, mask)) = self.cross.take() {
+            let cross = cross
+                .iter()
+                .map(|(k, v)| Ok((k.index_select(&ids, 0)?, v.index_select(&ids, 0)?)))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            self.cross = Some((cross, mask.index_select(&ids, 0)?));
+        }
+        Ok(())
+    }
+
+    fn self_mask(&self) -> Result<Tensor> {
+        let width = self.columns + 1;
+        let mut valid = Vec::with_capacity(self.rows.len() * width);
+        for r in &self.rows {
+            valid.extend((0..width).map(|c| c >= r.first_column));
+        }
+        Ok(Tensor::from_vec(
+            additive_mask(&valid),
+            (self.rows.len(), 1, 1, width),
+            &self.device,
+        )?)
+    }
+}
+
+/// Stacks cross-attention keys/values `[image; prompt]` of several queries,
+/// padded to the longest, with the additive mask `[B, 1, 1, M]` that hides the padding.
+fn stack_cross(
+    queries: &[&PrefilledQuery],
+    layers: usize,
+    device: &Device,
+) -> candle_core::Result<(Vec<KeyValues>, Tensor)> {
+    let longest = queries.iter().map(|q| q.cross_len()).max().unwrap_or(0);
+    let mut stacked = Vec::with_capacity(layers);
+    for layer in 0..layers {
+        let mut ks = Vec::with_capacity(queries.len());
+        let mut vs = Vec::with_capacity(queries.len());
+        for q in queries {
+            let (ik, iv) = &q.image.cross_kv[layer];
+            let (pk, pv) = &q.prompt_cross_kv[layer];
+            let pad = longest - q.cross_len();
+            if pad == 0 {
+                ks.push(Tensor::cat(&[ik, pk], 2)?);
+                vs.push(Tensor::cat(&[iv, pv], 2)?);
+            } else {
+                let (_, h, _, dh) = ik.dims4()?;
+                let zeros = Tensor::zeros((1, h, pad, dh), DType::F32, device)?;
+                ks.push(Tensor::cat(&[ik, pk, &zeros], 2)?);
+                vs.push(Tensor::cat(&[iv, pv, &zeros], 2)?);
+            }
+        }
+        stacked.push((Tensor::cat(&ks, 0)?, Tensor::cat(&vs, 0)?));
+    }
+    let mut valid = Vec::with_capacity(queries.len() * longest);
+    for q in queries {
+        valid.extend((0..longest).map(|j| j < q.cross_len()));
+    }
+    let mask = Tensor::from_vec(
+        additive_mask(&valid),
+        (queries.len(), 1, 1, longest),
+        device,
+    )?;
+    Ok((stacked, mask))
+}
+
+/// The whole network.
+pub struct RthModel {
+    cfg: ArchConfig,
+    kernels: Kernels,
+    device: Device,
+    patch_embed: Linear,
+    vit_positions: Tensor,
+    vit: Vec<EncoderBlock>,
+    vit_norm: LayerNorm,
+    image_proj: Linear,
+    token_embedding: Tensor,
+    prompt_positions: Tensor,
+    encoder: Vec<EncoderBlock>,
+    encoder_norm: LayerNorm,
+    decoder_positions: Tensor,
+    decoder: Vec<DecoderBlock>,
+    decoder_norm: LayerNorm,
+    lm_head: Linear,
+    stats: ModelStats,
+}
+
+impl RthModel {
+    /// Builds the network from `vb` (loaded weights, or an initializer).
+    pub fn new(cfg: &ArchConfig, vb: VarBuilder, kernels: Kernels) -> candle_core::Result<Self> {
+        let d = cfg.width;
+        let patch_dim = 3 * cfg.patch_size * cfg.patch_size;
+        let vit_vb = vb.pp("vit");
+        let enc_vb = vb.pp("encoder");
+        let dec_vb = vb.pp("decoder");
+        Ok(Self {
+            patch_embed: Linear::new(vit_vb.pp("patch_embed"), patch_dim, d)?,
+            vit_positions: embedding_table(vit_vb.clone(), cfg.image_tokens(), d, "positions")?,
+            vit: (0..cfg.vit_layers)
+                .map(|i| EncoderBlock::new(vit_vb.pp(format!("layers.{i}")), cfg))
+                .collect::<candle_core::Result<_>>()?,
+            vit_norm: LayerNorm::new(vit_vb.pp("norm"), d, cfg.layer_norm_eps)?,
+            image_proj: Linear::new(vb.pp("image_proj"), d, d)?,
+            token_embedding: embedding_table(vb.clone(), cfg.vocab_size, d, "token_embedding")?,
+            prompt_positions: embedding_table(
+                enc_vb.clone(),
+                cfg.max_prompt_len,
+                d,
+                "prompt_positions",
+            )?,
+            encoder: (0..cfg.encoder_layers)
+                .map(|i| EncoderBlock::new(enc_vb.pp(format!("layers.{i}")), cfg))
+                .collect::<candle_core::Result<_>>()?,
+            encoder_norm: LayerNorm::new(enc_vb.pp("norm"), d, cfg.layer_norm_eps)?,
+            decoder_positions: embedding_table(dec_vb.clone(), cfg.max_decode_len, d, "positions")?,
+            decoder: (0..cfg.decoder_layers)
+                .map(|i| DecoderBlock::new(dec_vb.pp(format!("layers.{i}")), cfg))
+                .collect::<candle_core::Result<_>>()?,
+            decoder_norm: LayerNorm::new(dec_vb.pp("norm"), d, cfg.layer_norm_eps)?,
+            lm_head: Linear::new(vb.pp("lm_head"), d, cfg.vocab_size)?,
+            cfg: cfg.clone(),
+            kernels,
+            device: vb.device().clone(),
+            stats: ModelStats::default(),
+        })
+    }
+
+    pub fn config(&self) -> &ArchConfig {
+        &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn stats(&self) -> StatsSnapshot {
+        self.stats.snapshot()
+    }
+
+    /// `[B, 3, S, S]` → `[B, N, 3·P·P]` patches in row-major patch order.
+    fn patchify(&self, pixels: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = pixels.dims4()?;
+        let (s, p) = (self.cfg.image_size, self.cfg.patch_size);
+        if c != 3 || h != s || w != s {
+            return Err(ModelError::InvalidFrame(format!(
+                "pixels must be [B, 3, {s}, {s}], got {:?}",
+                pixels.dims()
+            )));
+        }
+        let g = s / p;
+        Ok(pixels
+            .reshape((b, 3, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b, g * g, 3 * p * p))?)
+    }
+
+    /// The ViT and the image positions of the encoder for a batch of frames.
+    pub fn encode_images(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
+        let batch = pixels.dim(0)?;
+        let mut x = self
+            .patch_embed
+            .forward(&self.patchify(pixels)?)?
+            .broadcast_add(&self.vit_positions)?;
+        for block in &self.vit {
+            x = block.forward(&x, None, None, self.kernels)?.0;
+        }
+        let mut x = self
+            .image_proj
+            .forward(&self.vit_norm.forward(&x, self.kernels)?)?;
+        let mut encoder_kv = Vec::with_capacity(self.encoder.len());
+        for block in &self.encoder {
+            let (next, kv) = block.forward(&x, None, None, self.kernels)?;
+            encoder_kv.push(kv);
+            x = next;
+        }
+        let enc = self.encoder_norm.forward(&x, self.kernels)?;
+        let cross_kv = self
+            .decoder
+            .iter()
+            .map(|block| block.cross_keys_values(&enc))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        self.stats.images(batch);
+        let frame = |kv: &KeyValues, b: usize| -> candle_core::Result<KeyValues> {
+            Ok((kv.0.narrow(0, b, 1)?, kv.1.narrow(0, b, 1)?))
+        };
+        (0..batch)
+            .map(|b| {
+                Ok(Arc::new(ImageState {
+                    encoder_kv: encoder_kv
+                        .iter()
+                        .map(|kv| frame(kv, b))
+                        .collect::<candle_core::Result<_>>()?,
+                    cross_kv: cross_kv
+                        .iter()
+                        .map(|kv| frame(kv, b))
+                        .collect::<candle_core::Result<_>>()?,
+                }))
+            })
+            .collect()
+    }
+
+    /// Runs the prompt positions of many queries at once (padded to the
+    /// longest prompt and masked), over their frames' shared image states.
+    pub fn prefill(&self, items: &[PrefillItem<'_>]) -> Result<Vec<PrefilledQuery>> {
+        if items.is_empty() {
+            return Ok(vec![]);
+        }
+        let max_len = self.cfg.max_prompt_len;
+        for item in items {
+            if item.prompt.is_empty() || item.prompt.len() > max_len {
+                return Err(ModelError::InvalidPrompt(format!(
+                    "prompt has {} tokens, must be 1..={max_len}",
+                    item.prompt.len()
+                )));
+            }
+            if let Some(&t) = item
+                .prompt
+                .iter()
+                .find(|&&t| t as usize >= self.cfg.vocab_size)
+            {
+                return Err(ModelError::InvalidPrompt(format!(
+                    "token id {t} is outside the vocabulary of {}",
+                    self.cfg.vocab_size
+                )));
+            }
+        }
+        let batch = items.len();
+        let longest = items.iter().map(|i| i.prompt.len()).max().unwrap_or(0);
+        let image_tokens = items[0].image.image_tokens();
+        let mut ids = Vec::with_capacity(batch * longest);
+        let mut valid = Vec::with_capacity(batch * (image_tokens + longest));
+        for item in items {
+            ids.extend_from_slice(item.prompt);
+            ids.extend(std::iter::repeat_n(0u32, longest - item.prompt.len()));
+            valid.extend(std::iter::repeat_n(true, image_tokens));
+            valid.extend((0..longest).map(|j| j < item.prompt.len()));
+        }
+        let ids = Tensor::from_vec(ids, (batch, longest), &self.device)?;
+        let mask = Tensor::from_vec(
+            additive_mask(&valid),
+            (batch, 1, 1, image_tokens + longest),
+            &self.device,
+        )?;
+        let mut x = lookup(&self.token_embedding, &ids)?
+            .broadcast_add(&self.prompt_positions.narrow(0, 0, longest)?)?;
+        for (layer, block) in self.encoder.iter().enumerate() {
+            let ks: Vec<&Tensor> = items.iter().map(|i| &i.image.encoder_kv[layer].0).collect();
+            let vs: Vec<&Tensor> = items.iter().map(|i| &i.image.encoder_kv[layer].1).collect();
+            let prefix = (Tensor::cat(&ks, 0)?, Tensor::cat(&vs, 0)?);
+            x = block
+                .forward(&x, Some(&prefix), Some(&mask), self.kernels)?
+                .0;
+        }
+        let enc = self.encoder_norm.forward(&x, self.kernels)?;
+        let cross = self
+            .decoder
+            .iter()
+            .map(|block| block.cross_keys_values(&enc))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        self.stats
+            .prefill(batch, items.iter().map(|i| i.prompt.len()).sum());
+        items
+            .iter()
+            .enumerate()
+            .map(|(b, item)| {
+                let len = item.prompt.len();
+                let own = |t: &Tensor| t.narrow(0, b, 1)?.narrow(2, 0, len);
+                Ok(PrefilledQuery {
+                    image: item.image.clone(),
+                    prompt_cross_kv: cross
+                        .iter()
+                        .map(|(k, v)| Ok((own(k)?, own(v)?)))
+                        .collect::<candle_core::Result<_>>()?,
+                    prompt_len: len,
+                })
+            })
+            .collect()
+    }
+
+    pub fn new_batch(&self) -> DecodeBatch {
+        DecodeBatch {
+            rows: vec![],
+            self_kv: vec![None; self.decoder.len()],
+            columns: 0,
+            cross: None,
+            heads: self.cfg.heads,
+            head_dim: self.cfg.head_dim(),
+            device: self.device.clone(),
+        }
+    }
+
+    /// Feeds one token to every row of the batch; returns logits `[B, vocab]`.
+    pub fn decode_step(&self, batch: &mut DecodeBatch, tokens: &[u32]) -> Result<Tensor> {
+        if tokens.len() != batch.len() || batch.is_empty() {
+            return Err(ModelError::InvalidPrompt(format!(
+                "decode step got {} tokens for a batch of {}",
+                tokens.len(),
+                batch.len()
+            )));
+        }
+        if let Some(r) = batch
+            .rows
+            .iter()
+            .find(|r| r.position >= self.cfg.max_decode_len)
+        {
+            return Err(ModelError::InvalidPrompt(format!(
+                "a sequence reached the decoder's {} positions (at {})",
+                self.cfg.max_decode_len, r.position
+            )));
+        }
+        if let Some(&t) = tokens.iter().find(|&&t| t as usize >= self.cfg.vocab_size) {
+            return Err(ModelError::InvalidPrompt(format!(
+                "token id {t} is outside the vocabulary"
+            )));
+        }
+        let b = batch.len();
+        if batch.cross.is_none() {
+            let queries: Vec<&PrefilledQuery> =
+                batch.rows.iter().map(|r| r.query.as_ref()).collect();
+            batch.cross = Some(stack_cross(&queries, self.decoder.len(), &self.device)?);
+        }
+        let ids = Tensor::from_vec(tokens.to_vec(), (b, 1), &self.device)?;
+        let positions: Vec<u32> = batch.rows.iter().map(|r| r.position as u32).collect();
+        let positions = Tensor::from_vec(positions, (b, 1), &self.device)?;
+        let mut x =
+            (lookup(&self.token_embedding, &ids)? + lookup(&self.decoder_positions, &positions)?)?;
+        let self_mask = batch.self_mask()?;
+        let (cross, cross_mask) = batch.cross.as_ref().expect("built above");
+        for (layer, block) in self.decoder.iter().enumerate() {
+            let (next, kv) = block.forward(
+                &x,
+                batch.self_kv[layer].as_ref(),
+                &self_mask,
+                &cross[layer],
+                cross_mask,
+                self.kernels,
+            )?;
+            batch.self_kv[layer] = Some(kv);
+            x = next;
+        }
+        batch.columns += 1;
+        for r in batch.rows.iter_mut() {
+            r.position += 1;
+        }
+        self.stats.decode(b);
+        let logits = self
+            .lm_head
+            .forward(&self.decoder_norm.forward(&x, self.kernels)?)?;
+        Ok(logits.squeeze(1)?)
+    }
+
+    /// Teacher-forced decoder over whole target sequences, for training:
+    /// `inputs` is `[B, T]` (start token, then targets shifted right); returns
+    /// logits `[B, T, vocab]`. Every position attends to itself and earlier ones.
+    pub fn decode_teacher_forced(
+        &self,
+        queries: &[&PrefilledQuery],
+        inputs: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, t) = inputs.dims2()?;
+        if b != queries.len() || t == 0 || t > self.cfg.max_decode_len {
+            return Err(ModelError::InvalidPrompt(format!(
+                "teacher-forced inputs {:?} do not fit {} queries and {} positions",
+                inputs.dims(),
+                queries.len(),
+                self.cfg.max_decode_len
+            )));
+        }
+        let (cross, cross_mask) = stack_cross(queries, self.decoder.len(), &self.device)?;
+        let causal: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j <= i)).collect();
+        let self_mask = Tensor::from_vec(additive_mask(&causal), (1, 1, t, t), &self.device)?;
+        let mut x = lookup(&self.token_embedding, inputs)?
+            .broadcast_add(&self.decoder_positions.narrow(0, 0, t)?)?;
+        for (layer, block) in self.decoder.iter().enumerate() {
+            x = block
+                .forward(
+                    &x,
+                    None,
+                    &self_mask,
+                    &cross[layer],
+                    &cross_mask,
+                    self.kernels,
+                )?
+                .0;
+        }
+        Ok(self
+            .lm_head
+            .forward(&self.decoder_norm.forward(&x, self.kernels)?)?)
+    }
+}
+
+impl ArchConfig {
+    fn block_flops(&self, queries: f64, keys: f64) -> f64 {
+        let (d, m) = (self.width as f64, self.mlp_dim as f64);
+        queries * (2.0 * d * 3.0 * d + 2.0 * d * d + 4.0 * d * m) + 4.0 * queries * keys * d
+    }
+
+    /// Matmul FLOPs of encoding one frame (ViT, image positions, cross keys/values).
+    pub fn encode_flops(&self) -> f64 {
+        let n = self.image_tokens() as f64;
+        let d = self.width as f64;
+        let patch = 2.0 * n * (3 * self.patch_size * self.patch_size) as f64 * d;
+        let layers = (self.vit_layers + self.encoder_layers) as f64 * self.block_flops(n, n);
+        let proj = 2.0 * n * d * d;
+        let cross = self.decoder_layers as f64 * 2.0 * n * d * 2.0 * d;
+        patch + layers + proj + cross
+    }
+
+    /// Matmul FLOPs of prefilling one prompt of `prompt_len` tokens.
+    pub fn prefill_flops(&self, prompt_len: usize) -> f64 {
+        let p = prompt_len as f64;
+        let d = self.width as f64;
+        let keys = (self.image_tokens() + prompt_len) as f64;
+        self.encoder_layers as f64 * self.block_flops(p, keys)
+            + self.decoder_layers as f64 * 2.0 * p * d * 2.0 * d
+    }
+
+    /// Matmul FLOPs of one decode step of one row.
+    pub fn decode_flops(&self, self_len: usize, cross_len: usize) -> f64 {
+        let d = self.width as f64;
+        let per_layer =
+            self.block_flops(1.0, self_len as f64) + 2.0 * d * d * 2.0 + 4.0 * cross_len as f64 * d;
+        self.decoder_layers as f64 * per_layer + 2.0 * d * self.vocab_size as f64
+    }
+}

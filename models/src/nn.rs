@@ -1,0 +1,234 @@
+//! Transformer building blocks. Every op here has a backward pass in candle
+//! when `Kernels::Differentiable` is chosen (training); `Kernels::Fused` uses
+//! candle's fused layer-norm and softmax, which are faster but not
+//! differentiable (STACK-NOTES.md), for inference.
+
+use candle_core::{DType, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+/// Which kernels the forward pass uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernels {
+    Fused,
+    Differentiable,
+}
+
+/// A linear layer whose weight is stored pre-transposed, `[in, out]`, so the
+/// forward pass is `x · w + b` against a row-major right-hand side (the fast
+/// case of gemm's AVX-512 kernels, STACK-NOTES.md).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(vb: VarBuilder, fan_in: usize, fan_out: usize) -> Result<Self> {
+        let stdev = (1.0 / fan_in as f64).sqrt();
+        let weight = vb.get_with_hints(
+            (fan_in, fan_out),
+            "weight",
+            Init::Randn { mean: 0.0, stdev },
+        )?;
+        let bias = vb.get_with_hints(fan_out, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let fan_in = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let y = x
+            .reshape((rows, fan_in))?
+            .matmul(&self.weight)?
+            .broadcast_add(&self.bias)?;
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().expect("rank >= 1") = self.weight.dim(1)?;
+        y.reshape(out_dims)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+        match kernels {
+            Kernels::Fused => candle_nn::ops::layer_norm(
+                &x.contiguous()?,
+                &self.weight,
+                &self.bias,
+                self.eps as f32,
+            ),
+            Kernels::Differentiable => {
+                let mean = x.mean_keepdim(D::Minus1)?;
+                let centered = x.broadcast_sub(&mean)?;
+                let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+                centered
+                    .broadcast_div(&(var + self.eps)?.sqrt()?)?
+                    .broadcast_mul(&self.weight)?
+                    .broadcast_add(&self.bias)
+            }
+        }
+    }
+}
+
+pub fn softmax_last_dim(x: &Tensor, kernels: Kernels) -> Result<Tensor> {
+    match kernels {
+        Kernels::Fused => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
+        Kernels::Differentiable => {
+            let max = x.max_keepdim(D::Minus1)?;
+            let e = x.broadcast_sub(&max)?.exp()?;
+            e.broadcast_div(&e.sum_keepdim(D::Minus1)?)
+        }
+    }
+}
+
+/// `[B, T, H*Dh]` → `[B, H, T, Dh]`, contiguous.
+pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, t, d) = x.dims3()?;
+    x.reshape((b, t, heads, d / heads))?
+        .transpose(1, 2)?
+        .contiguous()
+}
+
+/// `[B, H, T, Dh]` → `[B, T, H*Dh]`.
+pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, h, t, dh) = x.dims4()?;
+    x.transpose(1, 2)?.contiguous()?.reshape((b, t, h * dh))
+}
+
+/// Scaled dot-product attention. `mask` is additive (0 or -inf) and broadcasts
+/// to `[B, H, Tq, Tk]`.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let scale = 1.0 / (q.dim(D::Minus1)? as f64).sqrt();
+    let mut scores = (q.matmul(&k.t()?)? * scale)?;
+    if let Some(mask) = mask {
+        scores = scores.broadcast_add(mask)?;
+    }
+    softmax_last_dim(&scores, kernels)?.matmul(v)
+}
+
+/// An additive mask row from a validity list: 0 where valid, -inf elsewhere.
+pub fn additive_mask(valid: &[bool]) -> Vec<f32> {
+    valid
+        .iter()
+        .map(|&ok| if ok { 0.0 } else { f32::NEG_INFINITY })
+        .collect()
+}
+
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(vb: VarBuilder, width: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            fc1: Linear::new(vb.pp("fc1"), width, hidden)?,
+            fc2: Linear::new(vb.pp("fc2"), hidden, width)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+    }
+}
+
+/// A learned table (token or position embedding), `[rows, width]`.
+pub fn embedding_table(vb: VarBuilder, rows: usize, width: usize, name: &str) -> Result<Tensor> {
+    vb.get_with_hints(
+        (rows, width),
+        name,
+        Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        },
+    )
+}
+
+/// Rows of `table` picked by `ids` (any shape), giving `ids.shape + [width]`.
+pub fn lookup(table: &Tensor, ids: &Tensor) -> Result<Tensor> {
+    let mut dims = ids.dims().to_vec();
+    dims.push(table.dim(1)?);
+    table
+        .index_select(&ids.flatten_all()?.to_dtype(DType::U32)?, 0)?
+        .reshape(dims)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn fused_and_differentiable_kernels_agree() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 2.0, (3, 5, 16), &dev).unwrap();
+        let vb = VarBuilder::zeros(DType::F32, &dev);
+        let ln = LayerNorm {
+            weight: Tensor::randn(1f32, 0.1, 16, &dev).unwrap(),
+            bias: Tensor::randn(0f32, 0.1, 16, &dev).unwrap(),
+            eps: 1e-5,
+        };
+        let _ = vb;
+        let a = ln.forward(&x, Kernels::Fused).unwrap();
+        let b = ln.forward(&x, Kernels::Differentiable).unwrap();
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-4, "layer norm differs by {diff}");
+        let a = softmax_last_dim(&x, Kernels::Fused).unwrap();
+        let b = softmax_last_dim(&x, Kernels::Differentiable).unwrap();
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-6, "softmax differs by {diff}");
+    }
+
+    #[test]
+    fn masked_keys_get_no_weight() {
+        let dev = Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (1, 1, 1, 4), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (1, 1, 3, 4), &dev).unwrap();
+        let v = Tensor::new(
+            &[[[[1f32, 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1e6, 0.]]]],
+            &dev,
+        )
+        .unwrap();
+        let mask = Tensor::new(additive_mask(&[true, true, false]), &dev).unwrap();
+        let out = attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
+        let out: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(out[2], 0.0);
+        assert!((out[0] + out[1] - 1.0).abs() < 1e-5);
+    }
+}

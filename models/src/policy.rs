@@ -1,0 +1,328 @@
+//! The policy as a whole: a loaded checkpoint's model, tokenizer, action
+//! tokenizer, labeler and prompts, with the RT-H queries and querying modes on top.
+
+use std::sync::Arc;
+
+use candle_core::Tensor;
+
+use crate::action::ActionTokenizer;
+use crate::config::CheckpointConfig;
+use crate::decoding::{beam_search_motions, decode_greedy, Constraints, Finished, QueryKind};
+use crate::error::{ModelError, Result};
+use crate::image_input::{frame_to_tensor, Frame};
+use crate::model::{ImageState, PrefillItem, PrefilledQuery, RthModel};
+use crate::motion::MotionLabeler;
+use crate::vocab::PolicyTokenizer;
+
+/// How a robot step uses the two queries (DESIGN.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepMode {
+    /// Action query only (RT-2).
+    Flat,
+    /// Motion query, then the action query with that motion: two rounds.
+    Sync,
+    /// The action query uses the motion predicted at the previous step while
+    /// the motion for the next step is predicted in the same batch: one round.
+    /// A step without a previous motion runs like `Sync`.
+    Async,
+}
+
+/// One robot step's input.
+pub struct StepInput<'a> {
+    pub image: &'a Arc<ImageState>,
+    pub task: &'a str,
+    /// Motion predicted at the previous step (or an operator's correction).
+    pub previous_motion: Option<&'a str>,
+}
+
+/// One robot step's result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutput {
+    pub action: Vec<f32>,
+    pub bins: Vec<u32>,
+    /// The motion the action query was conditioned on (None in flat mode).
+    pub motion_used: Option<String>,
+    /// The motion this step predicted (for the next step in async mode).
+    pub predicted_motion: Option<String>,
+}
+
+/// A top-k motion from beam search.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RankedMotion {
+    pub motion: String,
+    pub log_prob: f32,
+}
+
+pub struct Policy {
+    pub config: CheckpointConfig,
+    pub model: RthModel,
+    pub tokenizer: PolicyTokenizer,
+    pub actions: ActionTokenizer,
+    pub labeler: MotionLabeler,
+    pub constraints: Constraints,
+}
+
+impl Policy {
+    pub fn new(
+        config: CheckpointConfig,
+        tokenizer: PolicyTokenizer,
+        model: RthModel,
+    ) -> Result<Self> {
+        let actions = ActionTokenizer::new(config.action_space.clone())?;
+        let labeler = MotionLabeler::new(&config.action_space, &config.labeler)?;
+        let constraints = Constraints::new(
+            &tokenizer,
+            &labeler,
+            config.architecture.vocab_size,
+            config.action_space.len(),
+            config.max_motion_tokens,
+        )?;
+        Ok(Self {
+            config,
+            model,
+            tokenizer,
+            actions,
+            labeler,
+            constraints,
+        })
+    }
+
+    /// A frame as the model's `[3, S, S]` input.
+    pub fn frame_pixels(&self, frame: Frame<'_>) -> Result<Tensor> {
+        frame_to_tensor(
+            frame,
+            self.config.architecture.image_size,
+            &self.config.image,
+            self.model.device(),
+        )
+    }
+
+    /// Encodes frames given as `[3, S, S]` pixel tensors, in one batch.
+    pub fn encode_pixels(&self, pixels: &[Tensor]) -> Result<Vec<Arc<ImageState>>> {
+        if pixels.is_empty() {
+            return Ok(vec![]);
+        }
+        self.model.encode_images(&Tensor::stack(pixels, 0)?)
+    }
+
+    pub fn encode_frames(&self, frames: &[Frame<'_>]) -> Result<Vec<Arc<ImageState>>> {
+        let pixels = frames
+            .iter()
+            .map(|&f| self.frame_pixels(f))
+            .collect::<Result<Vec<_>>>()?;
+        self.encode_pixels(&pixels)
+    }
+
+    fn prompt_ids(&self, prompt: String, field: &str) -> Result<Vec<u32>> {
+        let ids = self.tokenizer.encode(&prompt)?;
+        let max = self.config.architecture.max_prompt_len;
+        if ids.len() > max {
+            return Err(ModelError::InvalidPrompt(format!(
+                "{field} is too long: the prompt has {} tokens, the model takes at most {max}",
+                ids.len()
+            )));
+        }
+        Ok(ids)
+    }
+
+    fn check_task(task: &str) -> Result<()> {
+        if task.trim().is_empty() {
+            return Err(ModelError::InvalidPrompt("task is empty".into()));
+        }
+        Ok(())
+    }
+
+    pub fn motion_prompt(&self, task: &str) -> Result<Vec<u32>> {
+        Self::check_task(task)?;
+        self.prompt_ids(self.config.prompts.motion_prompt(task), "task")
+    }
+
+    pub fn action_prompt(&self, task: &str, motion: &str) -> Result<Vec<u32>> {
+        Self::check_task(task)?;
+        if motion.trim().is_empty() {
+            return Err(ModelError::InvalidPrompt("motion is empty".into()));
+        }
+        self.prompt_ids(
+            self.config.prompts.action_prompt(task, motion),
+            "task with motion",
+        )
+    }
+
+    pub fn flat_prompt(&self, task: &str) -> Result<Vec<u32>> {
+        Self::check_task(task)?;
+        self.prompt_ids(self.config.prompts.flat_prompt(task), "task")
+    }
+
+    /// Prefills all queries in one batch, then decodes them in one batch.
+    pub fn run_queries(
+        &self,
+        queries: &[(QueryKind, &Arc<ImageState>, Vec<u32>)],
+    ) -> Result<Vec<Finished<usize>>> {
+        let items: Vec<PrefillItem> = queries
+            .iter()
+            .map(|(_, image, prompt)| PrefillItem { image, prompt })
+            .collect();
+        let prefilled = self.model.prefill(&items)?;
+        let jobs = queries
+            .iter()
+            .zip(prefilled)
+            .map(|((kind, _, _), p)| (*kind, Arc::new(p)))
+            .collect();
+        decode_greedy(&self.model, &self.constraints, jobs, false)
+    }
+
+    /// Text of a finished motion query.
+    pub fn motion_text(&self, tokens: &[u32]) -> Result<String> {
+        self.tokenizer.decode_words(tokens)
+    }
+
+    /// Bins and detokenized action of a finished action query.
+    pub fn action_values(&self, tokens: &[u32]) -> Result<(Vec<u32>, Vec<f32>)> {
+        let bins: Vec<u32> = tokens
+            .iter()
+            .map(|&t| {
+                if self.tokenizer.is_action_token(t) {
+                    Ok(t - self.tokenizer.action_base)
+                } else {
+                    Err(ModelError::InvalidAction(format!(
+                        "token {t} is not an action token"
+                    )))
+                }
+            })
+            .collect::<Result<_>>()?;
+        let action = self.actions.detokenize(&bins)?;
+        Ok((bins, action))
+    }
+
+    /// Runs one step for each input in the given mode, batching all queries
+    /// of a round together.
+    pub fn step(&self, inputs: &[StepInput<'_>], mode: StepMode) -> Result<Vec<StepOutput>> {
+        match mode {
+            StepMode::Flat => {
+                let queries = inputs
+                    .iter()
+                    .map(|i| Ok((QueryKind::Action, i.image, self.flat_prompt(i.task)?)))
+                    .collect::<Result<Vec<_>>>()?;
+                self.run_queries(&queries)?
+                    .iter()
+                    .map(|f| self.step_output(&f.tokens, None, None))
+                    .collect()
+            }
+            StepMode::Sync => {
+                let motions = self.predict_motions(inputs)?;
+                let used: Vec<Option<&str>> = motions.iter().map(|m| Some(m.as_str())).collect();
+                self.actions_for(inputs, &used, motions.clone())
+            }
+            StepMode::Async => {
+                // Without a previous motion the motion query has to run first (t = 0).
+                if inputs.iter().any(|i| i.previous_motion.is_none()) {
+                    return self.step(inputs, StepMode::Sync);
+                }
+                let mut queries = Vec::with_capacity(2 * inputs.len());
+                for i in inputs {
+                    let motion = i.previous_motion.expect("checked above");
+                    queries.push((
+                        QueryKind::Action,
+                        i.image,
+                        self.action_prompt(i.task, motion)?,
+                    ));
+                    queries.push((QueryKind::Motion, i.image, self.motion_prompt(i.task)?));
+                }
+                let done = self.run_queries(&queries)?;
+                inputs
+                    .iter()
+                    .zip(done.chunks(2))
+                    .map(|(i, pair)| {
+                        let predicted = self.motion_text(&pair[1].tokens)?;
+                        self.step_output(&pair[0].tokens, i.previous_motion, Some(predicted))
+                    })
+                    .collect()
+            }
+        }
+    }
+
+    fn predict_motions(&self, inputs: &[StepInput<'_>]) -> Result<Vec<String>> {
+        let queries = inputs
+            .iter()
+            .map(|i| Ok((QueryKind::Motion, i.image, self.motion_prompt(i.task)?)))
+            .collect::<Result<Vec<_>>>()?;
+        self.run_queries(&queries)?
+            .iter()
+            .map(|f| self.motion_text(&f.tokens))
+            .collect()
+    }
+
+    fn actions_for(
+        &self,
+        inputs: &[StepInput<'_>],
+        motions: &[Option<&str>],
+        predicted: Vec<String>,
+    ) -> Result<Vec<StepOutput>> {
+        let queries = inputs
+            .iter()
+            .zip(motions)
+            .map(|(i, m)| {
+                let motion = m.expect("sync steps always have a motion");
+                Ok((
+                    QueryKind::Action,
+                    i.image,
+                    self.action_prompt(i.task, motion)?,
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        self.run_queries(&queries)?
+            .iter()
+            .zip(motions.iter().zip(predicted))
+            .map(|(f, (m, p))| self.step_output(&f.tokens, *m, Some(p)))
+            .collect()
+    }
+
+    fn step_output(
+        &self,
+        tokens: &[u32],
+        used: Option<&str>,
+        predicted: Option<String>,
+    ) -> Result<StepOutput> {
+        let (bins, action) = self.action_values(tokens)?;
+        Ok(StepOutput {
+            action,
+            bins,
+            motion_used: used.map(str::to_string),
+            predicted_motion: predicted,
+        })
+    }
+
+    /// Top-k motions for a frame and task by beam search.
+    pub fn top_motions(
+        &self,
+        image: &Arc<ImageState>,
+        task: &str,
+        beam_width: usize,
+        top_k: usize,
+    ) -> Result<Vec<RankedMotion>> {
+        let prompt = self.motion_prompt(task)?;
+        let query: PrefilledQuery = self
+            .model
+            .prefill(&[PrefillItem {
+                image,
+                prompt: &prompt,
+            }])?
+            .pop()
+            .expect("one query in, one out");
+        beam_search_motions(
+            &self.model,
+            &self.constraints,
+            Arc::new(query),
+            beam_width,
+            top_k,
+        )?
+        .into_iter()
+        .map(|h| {
+            Ok(RankedMotion {
+                motion: self.motion_text(&h.tokens)?,
+                log_prob: h.log_prob,
+            })
+        })
+        .collect()
+    }
+}

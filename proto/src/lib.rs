@@ -1,0 +1,1 @@
+//! The rth wire contract (gRPC/protobuf). Placeholder until the server issue lands.

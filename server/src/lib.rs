@@ -1,0 +1,1 @@
+//! The rth network service. Placeholder until the server issue lands.
