@@ -97,13 +97,13 @@ impl ArchConfig {
                 return bad(format!("architecture.{name} must be > 0"));
             }
         }
-        if self.image_size % self.patch_size != 0 {
+        if !self.image_size.is_multiple_of(self.patch_size) {
             return bad(format!(
                 "architecture.image_size {} is not a multiple of patch_size {}",
                 self.image_size, self.patch_size
             ));
         }
-        if self.width % self.heads != 0 {
+        if !self.width.is_multiple_of(self.heads) {
             return bad(format!(
                 "architecture.width {} is not a multiple of heads {}",
                 self.width, self.heads
@@ -163,7 +163,7 @@ impl CheckpointConfig {
         MotionLabeler::new(&self.action_space, &self.labeler)?;
         self.prompts.validate()?;
         for (i, (m, s)) in self.image.mean.iter().zip(&self.image.std).enumerate() {
-            if !m.is_finite() || !(s.is_finite() && *s > 0.0) {
+            if !(m.is_finite() && s.is_finite() && *s > 0.0) {
                 return bad(format!(
                     "image: channel {i} needs a finite mean and a std > 0"
                 ));

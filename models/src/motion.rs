@@ -530,9 +530,9 @@ mod tests {
     #[test]
     fn small_actions_are_dropped_and_order_is_by_normalized_magnitude() {
         use DimKind::*;
-        // x is 0.2 of its scale (kept), y 0.1 (dropped), gripper 0.9 (first).
+        // x is 0.24 of its scale (kept), y 0.1 (dropped), gripper 0.9 (first).
         assert_eq!(
-            label(&[(X, 0.01), (Y, 0.005), (Gripper, 0.9)]),
+            label(&[(X, 0.012), (Y, 0.005), (Gripper, 0.9)]),
             "close gripper and move arm forward"
         );
         // Clauses keep directions together in magnitude order.

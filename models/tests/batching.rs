@@ -1,0 +1,308 @@
+//! The model's batching contract: a query decoded alone and inside a batch of
+//! mixed motion/action queries (other prompt lengths, joining mid-decode, over
+//! shared and unshared image states) gives the same tokens and logits; the
+//! second query over a shared image state does no image work; the training
+//! path (teacher forcing) computes what incremental decoding computes.
+
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use rth_models::decoding::{decode_greedy, Finished, GreedyBatch, QueryKind};
+use rth_models::{load_policy_dir, ImageState, Policy, PrefillItem, StepInput, StepMode};
+
+fn policy() -> Policy {
+    load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap()
+}
+
+fn frames(policy: &Policy, n: usize) -> Vec<Tensor> {
+    let s = policy.config.architecture.image_size;
+    (0..n)
+        .map(|i| {
+            Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu)
+                .unwrap()
+                .affine(1.0, i as f64 * 0.1)
+                .unwrap()
+        })
+        .collect()
+}
+
+struct Job {
+    kind: QueryKind,
+    frame: usize,
+    prompt: Vec<u32>,
+}
+
+fn jobs(policy: &Policy) -> Vec<Job> {
+    let task = |i: usize| {
+        [
+            "pick the red cube",
+            "push the blue cylinder left",
+            "place the green cube in the bowl",
+        ][i]
+    };
+    vec![
+        Job {
+            kind: QueryKind::Motion,
+            frame: 0,
+            prompt: policy.motion_prompt(task(0)).unwrap(),
+        },
+        Job {
+            kind: QueryKind::Action,
+            frame: 0,
+            prompt: policy.action_prompt(task(0), "move arm forward").unwrap(),
+        },
+        Job {
+            kind: QueryKind::Action,
+            frame: 1,
+            prompt: policy
+                .action_prompt(task(1), "move arm left and close gripper")
+                .unwrap(),
+        },
+        Job {
+            kind: QueryKind::Motion,
+            frame: 1,
+            prompt: policy.motion_prompt(task(1)).unwrap(),
+        },
+        Job {
+            kind: QueryKind::Motion,
+            frame: 2,
+            prompt: policy.motion_prompt(task(2)).unwrap(),
+        },
+        Job {
+            kind: QueryKind::Action,
+            frame: 2,
+            prompt: policy.flat_prompt(task(2)).unwrap(),
+        },
+    ]
+}
+
+fn alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Finished<usize> {
+    let image = policy
+        .encode_pixels(&[pixels[job.frame].clone()])
+        .unwrap()
+        .remove(0);
+    let q = policy
+        .model
+        .prefill(&[PrefillItem {
+            image: &image,
+            prompt: &job.prompt,
+        }])
+        .unwrap()
+        .remove(0);
+    decode_greedy(
+        &policy.model,
+        &policy.constraints,
+        vec![(job.kind, Arc::new(q))],
+        true,
+    )
+    .unwrap()
+    .remove(0)
+}
+
+fn assert_close(a: &Finished<usize>, b: &Finished<usize>, what: &str) {
+    assert_eq!(a.tokens, b.tokens, "{what}: tokens differ");
+    assert_eq!(a.step_logits.len(), b.step_logits.len());
+    for (step, (x, y)) in a.step_logits.iter().zip(&b.step_logits).enumerate() {
+        let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let diff = x.iter().zip(y).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        assert!(
+            diff <= 1e-4 * scale,
+            "{what}: step {step} logits differ by {diff} (scale {scale})"
+        );
+    }
+}
+
+#[test]
+fn a_query_decodes_the_same_alone_and_in_a_mixed_batch() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    let jobs = jobs(&policy);
+    let reference: Vec<_> = jobs.iter().map(|j| alone(&policy, &pixels, j)).collect();
+
+    // Shared image states: one encoding per frame, both of its queries use it.
+    let shared = policy.encode_pixels(&pixels).unwrap();
+    // Unshared: frame 0 encoded a second time for its action query.
+    let extra = policy
+        .encode_pixels(&[pixels[0].clone(), pixels[1].clone()])
+        .unwrap();
+    let state_for = |i: usize| -> &Arc<ImageState> {
+        if i == 1 {
+            &extra[0]
+        } else {
+            &shared[jobs[i].frame]
+        }
+    };
+    let items: Vec<PrefillItem> = (0..jobs.len())
+        .map(|i| PrefillItem {
+            image: state_for(i),
+            prompt: &jobs[i].prompt,
+        })
+        .collect();
+    // Prefill in two groups with different prompt lengths; the second joins mid-decode.
+    let mut first = policy.model.prefill(&items[..3]).unwrap();
+    let mut second = policy.model.prefill(&items[3..]).unwrap();
+    let mut batch = GreedyBatch::new(&policy.model, true);
+    for (i, q) in first.drain(..).enumerate() {
+        batch.join(i, jobs[i].kind, Arc::new(q)).unwrap();
+    }
+    let mut results: Vec<Option<Finished<usize>>> = (0..jobs.len()).map(|_| None).collect();
+    for _ in 0..2 {
+        for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+            let i = f.tag;
+            results[i] = Some(f);
+        }
+    }
+    for (i, q) in second.drain(..).enumerate() {
+        batch.join(3 + i, jobs[3 + i].kind, Arc::new(q)).unwrap();
+    }
+    while !batch.is_empty() {
+        for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+            let i = f.tag;
+            results[i] = Some(f);
+        }
+    }
+    for (i, (r, got)) in reference.iter().zip(results).enumerate() {
+        assert_close(r, &got.unwrap(), &format!("query {i}"));
+    }
+}
+
+#[test]
+fn action_queries_emit_exactly_one_bin_per_dimension_and_motions_parse() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    for job in jobs(&policy) {
+        let f = alone(&policy, &pixels, &job);
+        match job.kind {
+            QueryKind::Action => {
+                assert_eq!(f.tokens.len(), policy.actions.space().len());
+                let (bins, action) = policy.action_values(&f.tokens).unwrap();
+                assert!(bins.iter().all(|&b| b < 256));
+                for (v, d) in action.iter().zip(&policy.actions.space().dims) {
+                    assert!(*v >= d.low && *v <= d.high);
+                }
+            }
+            QueryKind::Motion => {
+                let text = policy.motion_text(&f.tokens).unwrap();
+                policy
+                    .labeler
+                    .parse(&text)
+                    .unwrap_or_else(|e| panic!("{text:?}: {e}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_second_query_over_a_shared_image_state_does_no_image_work() {
+    let policy = policy();
+    let pixels = frames(&policy, 1);
+    let before = policy.model.stats();
+    let image = policy.encode_pixels(&pixels).unwrap().remove(0);
+    let encoded = policy.model.stats() - before;
+    assert_eq!((encoded.vit_frames, encoded.image_encoder_frames), (1, 1));
+
+    let task = "pick the red cube";
+    let after_encode = policy.model.stats();
+    let input = StepInput {
+        image: &image,
+        task,
+        previous_motion: Some("move arm forward"),
+    };
+    policy.step(&[input], StepMode::Async).unwrap();
+    let work = policy.model.stats() - after_encode;
+    assert_eq!(work.vit_frames, 0);
+    assert_eq!(work.image_encoder_frames, 0);
+    assert_eq!(work.prefill_queries, 2);
+}
+
+#[test]
+fn async_step_is_one_model_round_and_sync_is_two() {
+    let policy = policy();
+    let image = policy.encode_pixels(&frames(&policy, 1)).unwrap().remove(0);
+    let task = "pick the red cube";
+    let run = |mode, previous| {
+        let before = policy.model.stats();
+        let out = policy
+            .step(
+                &[StepInput {
+                    image: &image,
+                    task,
+                    previous_motion: previous,
+                }],
+                mode,
+            )
+            .unwrap()
+            .remove(0);
+        (out, policy.model.stats() - before)
+    };
+    let (sync, sync_work) = run(StepMode::Sync, None);
+    let motion = sync.predicted_motion.clone().unwrap();
+    let motion_steps = policy.tokenizer.encode(&motion).unwrap().len() as u64;
+    let action_steps = policy.actions.space().len() as u64;
+    // A motion query may end on a grammar leaf without <eos>, so allow one step less.
+    assert!(sync_work.decode_steps >= motion_steps + action_steps);
+    assert!(sync_work.decode_steps <= motion_steps + 1 + action_steps);
+    assert_eq!(sync_work.prefill_queries, 2);
+
+    let (async_out, async_work) = run(StepMode::Async, Some(&motion));
+    assert_eq!(async_out.motion_used.as_deref(), Some(motion.as_str()));
+    // The same motion conditioned the same action in both modes.
+    assert_eq!(async_out.bins, sync.bins);
+    assert_eq!(async_out.predicted_motion, sync.predicted_motion);
+    assert_eq!(
+        async_work.decode_steps,
+        action_steps.max(sync_work.decode_steps - action_steps)
+    );
+    assert_eq!(async_work.decode_rows, sync_work.decode_rows);
+}
+
+#[test]
+fn teacher_forcing_computes_what_incremental_decoding_computes() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    for job in jobs(&policy).iter().take(3) {
+        let f = alone(&policy, &pixels, job);
+        let image = policy
+            .encode_pixels(&[pixels[job.frame].clone()])
+            .unwrap()
+            .remove(0);
+        let q = policy
+            .model
+            .prefill(&[PrefillItem {
+                image: &image,
+                prompt: &job.prompt,
+            }])
+            .unwrap()
+            .remove(0);
+        let mut inputs = vec![policy.constraints.bos];
+        inputs.extend(&f.tokens);
+        inputs.truncate(f.step_logits.len());
+        let t = inputs.len();
+        let ids = Tensor::from_vec(inputs, (1, t), &Device::Cpu).unwrap();
+        let logits = policy.model.decode_teacher_forced(&[&q], &ids).unwrap();
+        let logits: Vec<Vec<f32>> = logits.squeeze(0).unwrap().to_vec2().unwrap();
+        for (step, (a, b)) in logits.iter().zip(&f.step_logits).enumerate() {
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(diff <= 1e-4 * scale, "step {step}: {diff}");
+        }
+    }
+}
+
+#[test]
+fn beam_search_returns_distinct_grammatical_motions_best_first() {
+    let policy = policy();
+    let image = policy.encode_pixels(&frames(&policy, 1)).unwrap().remove(0);
+    let ranked = policy
+        .top_motions(&image, "pick the red cube", 6, 4)
+        .unwrap();
+    assert_eq!(ranked.len(), 4);
+    for pair in ranked.windows(2) {
+        assert!(pair[0].log_prob >= pair[1].log_prob);
+        assert_ne!(pair[0].motion, pair[1].motion);
+    }
+    for r in &ranked {
+        policy.labeler.parse(&r.motion).unwrap();
+        assert!(r.log_prob <= 0.0);
+    }
+}
