@@ -1,1 +1,322 @@
-fn main() {}
+//! Model benchmark: `cargo bench -p rth-models`.
+//!
+//! Times, on the committed checkpoint, the three model calls (encode, prefill,
+//! decode) at batch 1, 4, 16 and 64, and one robot step for N robots in each
+//! querying mode: flat (action query only), sync (motion round, then action
+//! round), async (both queries over one shared image state, in one batch),
+//! async without sharing the image state, and async served one robot at a
+//! time. Prints one table with medians, per-item times, achieved GFLOP/s
+//! (matmul FLOPs counted from the architecture) and each step's ratio to flat.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use rth_models::decoding::{decode_greedy, GreedyBatch, QueryKind};
+use rth_models::threads::{default_threads, model_thread_pool};
+use rth_models::{load_policy_dir, ImageState, Policy, PrefillItem, StepInput, StepMode};
+
+const BATCHES: [usize; 4] = [1, 4, 16, 64];
+const TASK: &str = "pick the red cube";
+const PREVIOUS_MOTION: &str = "move arm forward";
+
+/// Medians of the times `f` reports over repeated runs (one warm-up, at
+/// least 9 runs and 0.8 s, at most 100 runs).
+fn medians<const K: usize, F: FnMut() -> [Duration; K]>(mut f: F) -> [Duration; K] {
+    f();
+    let mut runs: Vec<[Duration; K]> = Vec::new();
+    let start = Instant::now();
+    while runs.len() < 9 || (start.elapsed() < Duration::from_millis(800) && runs.len() < 100) {
+        runs.push(f());
+    }
+    std::array::from_fn(|i| {
+        let mut times: Vec<Duration> = runs.iter().map(|r| r[i]).collect();
+        times.sort();
+        times[times.len() / 2]
+    })
+}
+
+fn median<F: FnMut()>(mut f: F) -> Duration {
+    medians(|| {
+        let t = Instant::now();
+        f();
+        [t.elapsed()]
+    })[0]
+}
+
+struct Row {
+    threads: usize,
+    what: String,
+    batch: usize,
+    time: Duration,
+    flops: Option<f64>,
+    vs_flat: Option<f64>,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+fn pixels(policy: &Policy, n: usize) -> Vec<Tensor> {
+    let s = policy.config.architecture.image_size;
+    (0..n)
+        .map(|_| Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu).unwrap())
+        .collect()
+}
+
+fn step(policy: &Policy, frames: &[Tensor], mode: StepMode) {
+    let images = policy.encode_pixels(frames).unwrap();
+    let inputs: Vec<StepInput> = images
+        .iter()
+        .map(|image| StepInput {
+            image,
+            task: TASK,
+            previous_motion: Some(PREVIOUS_MOTION),
+        })
+        .collect();
+    policy.step(&inputs, mode).unwrap();
+}
+
+/// An async step driven the way the server drives it: both queries of each
+/// robot prefilled together and decoded in one continuous batch. Returns the
+/// time until every action is ready (what the robot waits for) and until the
+/// motion queries for the next step have finished too.
+fn async_step_latency(policy: &Policy, frames: &[Tensor]) -> [Duration; 2] {
+    let start = Instant::now();
+    let images = policy.encode_pixels(frames).unwrap();
+    let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
+    let motion = policy.motion_prompt(TASK).unwrap();
+    let items: Vec<PrefillItem> = images
+        .iter()
+        .flat_map(|image| {
+            [
+                PrefillItem {
+                    image,
+                    prompt: &action,
+                },
+                PrefillItem {
+                    image,
+                    prompt: &motion,
+                },
+            ]
+        })
+        .collect();
+    let mut batch = GreedyBatch::new(&policy.model, false);
+    for (i, q) in policy
+        .model
+        .prefill(&items)
+        .unwrap()
+        .into_iter()
+        .enumerate()
+    {
+        let kind = if i % 2 == 0 {
+            QueryKind::Action
+        } else {
+            QueryKind::Motion
+        };
+        batch.join(kind, kind, Arc::new(q)).unwrap();
+    }
+    let mut actions_left = frames.len();
+    let mut action_ready = Duration::ZERO;
+    while !batch.is_empty() {
+        for done in batch.step(&policy.model, &policy.constraints).unwrap() {
+            if done.tag == QueryKind::Action {
+                actions_left -= 1;
+                if actions_left == 0 {
+                    action_ready = start.elapsed();
+                }
+            }
+        }
+    }
+    [action_ready, start.elapsed()]
+}
+
+/// Async without sharing: each query encodes its own copy of the frame.
+fn async_unshared(policy: &Policy, frames: &[Tensor]) {
+    let doubled: Vec<Tensor> = frames.iter().flat_map(|f| [f.clone(), f.clone()]).collect();
+    let images = policy.encode_pixels(&doubled).unwrap();
+    let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
+    let motion = policy.motion_prompt(TASK).unwrap();
+    let queries: Vec<(QueryKind, &Arc<ImageState>, Vec<u32>)> = images
+        .chunks(2)
+        .flat_map(|pair| {
+            [
+                (QueryKind::Action, &pair[0], action.clone()),
+                (QueryKind::Motion, &pair[1], motion.clone()),
+            ]
+        })
+        .collect();
+    policy.run_queries(&queries).unwrap();
+}
+
+fn main() {
+    let most = default_threads();
+    let thread_counts: Vec<usize> = if most > 1 { vec![1, most] } else { vec![1] };
+    let policy =
+        load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap();
+    let arch = policy.config.architecture.clone();
+    let motion_prompt = policy.motion_prompt(TASK).unwrap();
+    let action_prompt = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
+    let action_dims = policy.actions.space().len();
+    let mut rows: Vec<Row> = Vec::new();
+
+    let only: Option<String> = std::env::args()
+        .skip(1)
+        .find(|a| a == "ops" || a == "steps");
+    let mut motion_tokens = 0;
+    for &threads in &thread_counts {
+        let pool = model_thread_pool(threads).unwrap();
+        pool.install(|| {
+            for &b in BATCHES.iter().filter(|_| only.as_deref() != Some("steps")) {
+                let frames = pixels(&policy, b);
+                let stacked = Tensor::stack(&frames, 0).unwrap();
+                rows.push(Row {
+                    threads,
+                    what: "encode (ViT + image positions)".into(),
+                    batch: b,
+                    time: median(|| {
+                        policy.model.encode_images(&stacked).unwrap();
+                    }),
+                    flops: Some(b as f64 * arch.encode_flops()),
+                    vs_flat: None,
+                });
+                let images = policy.model.encode_images(&stacked).unwrap();
+                let items: Vec<PrefillItem> = images
+                    .iter()
+                    .map(|image| PrefillItem {
+                        image,
+                        prompt: &action_prompt,
+                    })
+                    .collect();
+                rows.push(Row {
+                    threads,
+                    what: format!("prefill ({}-token prompt)", action_prompt.len()),
+                    batch: b,
+                    time: median(|| {
+                        policy.model.prefill(&items).unwrap();
+                    }),
+                    flops: Some(b as f64 * arch.prefill_flops(action_prompt.len())),
+                    vs_flat: None,
+                });
+                let prefilled: Vec<Arc<_>> = policy
+                    .model
+                    .prefill(&items)
+                    .unwrap()
+                    .into_iter()
+                    .map(Arc::new)
+                    .collect();
+                let cross = arch.image_tokens() + action_prompt.len();
+                let decode_flops: f64 =
+                    (1..=action_dims).map(|c| arch.decode_flops(c, cross)).sum();
+                let whole = median(|| {
+                    let jobs = prefilled
+                        .iter()
+                        .map(|q| (QueryKind::Action, q.clone()))
+                        .collect();
+                    decode_greedy(&policy.model, &policy.constraints, jobs, false).unwrap();
+                });
+                rows.push(Row {
+                    threads,
+                    what: "decode step (action rows)".into(),
+                    batch: b,
+                    time: whole / action_dims as u32,
+                    flops: Some(b as f64 * decode_flops / action_dims as f64),
+                    vs_flat: None,
+                });
+            }
+            motion_tokens = {
+                let image = policy.encode_pixels(&pixels(&policy, 1)).unwrap();
+                let q = vec![(QueryKind::Motion, &image[0], motion_prompt.clone())];
+                policy.run_queries(&q).unwrap()[0].tokens.len()
+            };
+
+            for &n in BATCHES.iter().filter(|_| only.as_deref() != Some("ops")) {
+                let frames = pixels(&policy, n);
+                let flat = median(|| step(&policy, &frames, StepMode::Flat));
+                let mut push = |what: &str, time: Duration| {
+                    rows.push(Row {
+                        threads,
+                        what: what.into(),
+                        batch: n,
+                        time,
+                        flops: None,
+                        vs_flat: Some(time.as_secs_f64() / flat.as_secs_f64()),
+                    })
+                };
+                push("step: flat", flat);
+                push(
+                    "step: sync (2 rounds)",
+                    median(|| step(&policy, &frames, StepMode::Sync)),
+                );
+                let [ready, total] = medians(|| async_step_latency(&policy, &frames));
+                push("step: async, action ready", ready);
+                push("step: async, next motion ready", total);
+                push(
+                    "step: async, image not shared",
+                    median(|| async_unshared(&policy, &frames)),
+                );
+                push(
+                    "step: async, one robot at a time",
+                    median(|| {
+                        for f in &frames {
+                            step(&policy, std::slice::from_ref(f), StepMode::Async);
+                        }
+                    }),
+                );
+            }
+        });
+    }
+
+    println!(
+        "checkpoint {} (trained: {}), width {}, {} image tokens; medians of >= 9 runs",
+        policy.config.name,
+        policy.config.trained,
+        arch.width,
+        arch.image_tokens()
+    );
+    println!(
+        "| {:>7} | {:<34} | {:>5} | {:>10} | {:>12} | {:>8} | {:>7} |",
+        "threads", "what", "batch", "median ms", "ms per item", "GFLOP/s", "vs flat"
+    );
+    println!(
+        "|{:->9}|{:-<36}|{:->7}|{:->12}|{:->14}|{:->10}|{:->9}|",
+        "", "", "", "", "", "", ""
+    );
+    for r in &rows {
+        let gflops = r.flops.map_or("".into(), |f| {
+            format!("{:.1}", f / r.time.as_secs_f64() / 1e9)
+        });
+        let vs = r.vs_flat.map_or("".into(), |v| format!("{v:.2}x"));
+        println!(
+            "| {:>7} | {:<34} | {:>5} | {:>10.3} | {:>12.3} | {:>8} | {:>7} |",
+            r.threads,
+            r.what,
+            r.batch,
+            ms(r.time),
+            ms(r.time) / r.batch as f64,
+            gflops,
+            vs
+        );
+    }
+    if motion_tokens > 0 {
+        let flat_prompt = policy.flat_prompt(TASK).unwrap().len();
+        let cross = |p: usize| arch.image_tokens() + p;
+        let decode = |steps: usize, p: usize| -> f64 {
+            (1..=steps).map(|c| arch.decode_flops(c, cross(p))).sum()
+        };
+        let flat = arch.encode_flops()
+            + arch.prefill_flops(flat_prompt)
+            + decode(action_dims, flat_prompt);
+        let asynchronous = arch.encode_flops()
+            + arch.prefill_flops(action_prompt.len())
+            + arch.prefill_flops(motion_prompt.len())
+            + decode(action_dims, action_prompt.len())
+            + decode(motion_tokens + 1, motion_prompt.len());
+        println!(
+            "FLOPs per robot step: flat {:.1} M, async {:.1} M (ratio {:.3}; this checkpoint's motion query decodes {motion_tokens} words + <eos> for the benchmark task)",
+            flat / 1e6,
+            asynchronous / 1e6,
+            asynchronous / flat
+        );
+    }
+}

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::action::ActionSpace;
 use crate::error::{ModelError, Result};
 use crate::motion::{LabelerConfig, MotionLabeler};
+use crate::nn::Activation;
 use crate::prompts::PromptTemplates;
 
 /// Sizes of the ViT and the encoder-decoder transformer.
@@ -27,6 +28,7 @@ pub struct ArchConfig {
     /// Longest output, in tokens including the start token, the decoder has positions for.
     pub max_decode_len: usize,
     pub layer_norm_eps: f64,
+    pub activation: Activation,
 }
 
 impl ArchConfig {
@@ -45,6 +47,7 @@ impl ArchConfig {
             max_prompt_len: 48,
             max_decode_len: 16,
             layer_norm_eps: 1e-5,
+            activation: Activation::QuickGelu,
         }
     }
 

@@ -33,7 +33,7 @@ pub use config::{ArchConfig, CheckpointConfig};
 pub use decoding::{Constraints, Finished, GreedyBatch, QueryKind};
 pub use error::{ModelError, Result};
 pub use image_input::Frame;
-pub use model::{DecodeBatch, ImageState, PrefillItem, PrefilledQuery, RthModel};
+pub use model::{BatchLimits, DecodeBatch, ImageState, PrefillItem, PrefilledQuery, RthModel};
 pub use motion::{LanguageMotion, MotionLabeler};
 pub use policy::{Policy, StepInput, StepMode, StepOutput};
 pub use stats::StatsSnapshot;

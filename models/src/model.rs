@@ -19,8 +19,8 @@ use candle_nn::VarBuilder;
 use crate::config::ArchConfig;
 use crate::error::{ModelError, Result};
 use crate::nn::{
-    additive_mask, attention, embedding_table, lookup, merge_heads, split_heads, Kernels,
-    LayerNorm, Linear, Mlp,
+    additive_mask, attention, embedding_table, lookup, merge_heads, single_query_attention,
+    split_heads, Kernels, LayerNorm, Linear, Mlp,
 };
 use crate::stats::{ModelStats, StatsSnapshot};
 
@@ -66,7 +66,7 @@ impl EncoderBlock {
             norm1: LayerNorm::new(vb.pp("norm1"), w, eps)?,
             attn: SelfAttention::new(vb.pp("attn"), w, cfg.heads)?,
             norm2: LayerNorm::new(vb.pp("norm2"), w, eps)?,
-            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim)?,
+            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim, cfg.activation)?,
         })
     }
 
@@ -112,7 +112,7 @@ impl DecoderBlock {
             cross_kv: Linear::new(vb.pp("cross_attn.kv"), w, 2 * w)?,
             cross_out: Linear::new(vb.pp("cross_attn.out"), w, w)?,
             norm3: LayerNorm::new(vb.pp("norm3"), w, eps)?,
-            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim)?,
+            mlp: Mlp::new(vb.pp("mlp"), w, cfg.mlp_dim, cfg.activation)?,
             heads: cfg.heads,
         })
     }
@@ -141,7 +141,12 @@ impl DecoderBlock {
             Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
             None => (k, v),
         };
-        let a = merge_heads(&attention(&q, &keys, &values, Some(self_mask), kernels)?)?;
+        let attend = if q.dim(2)? == 1 {
+            single_query_attention
+        } else {
+            attention
+        };
+        let a = merge_heads(&attend(&q, &keys, &values, Some(self_mask), kernels)?)?;
         let x = (x + self.self_attn.out.forward(&a)?)?;
         let q = split_heads(
             &self.cross_q.forward(&self.norm2.forward(&x, kernels)?)?,
@@ -321,6 +326,22 @@ impl DecodeBatch {
     }
 }
 
+/// Splits indices sorted by length into runs of at most `limit` whose longest
+/// length is at most 1.25× the shortest, so padding wastes little work.
+fn length_groups(sorted: &[usize], len: impl Fn(usize) -> usize, limit: usize) -> Vec<&[usize]> {
+    let mut groups = Vec::new();
+    let mut start = 0;
+    for i in 1..=sorted.len() {
+        let full = i - start == limit;
+        let too_long = i < sorted.len() && 4 * len(sorted[i]) > 5 * len(sorted[start]);
+        if i == sorted.len() || full || too_long {
+            groups.push(&sorted[start..i]);
+            start = i;
+        }
+    }
+    groups
+}
+
 /// Stacks cross-attention keys/values `[image; prompt]` of several queries,
 /// padded to the longest, with the additive mask `[B, 1, 1, M]` that hides the padding.
 fn stack_cross(
@@ -361,9 +382,29 @@ fn stack_cross(
     Ok((stacked, mask))
 }
 
+/// How many frames or queries one encode or prefill call processes at once.
+/// Larger batches fall out of cache on CPU: measured here (see
+/// `models/README.md`), encoding ran at 2.2 ms a frame in batches of 4 but
+/// 3.0–3.6 ms a frame in batches of 64.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchLimits {
+    pub encode_frames: usize,
+    pub prefill_queries: usize,
+}
+
+impl Default for BatchLimits {
+    fn default() -> Self {
+        Self {
+            encode_frames: 8,
+            prefill_queries: 16,
+        }
+    }
+}
+
 /// The whole network.
 pub struct RthModel {
     cfg: ArchConfig,
+    limits: BatchLimits,
     kernels: Kernels,
     device: Device,
     patch_embed: Linear,
@@ -416,6 +457,7 @@ impl RthModel {
             decoder_norm: LayerNorm::new(dec_vb.pp("norm"), d, cfg.layer_norm_eps)?,
             lm_head: Linear::new(vb.pp("lm_head"), d, cfg.vocab_size)?,
             cfg: cfg.clone(),
+            limits: BatchLimits::default(),
             kernels,
             device: vb.device().clone(),
             stats: ModelStats::default(),
@@ -424,6 +466,20 @@ impl RthModel {
 
     pub fn config(&self) -> &ArchConfig {
         &self.cfg
+    }
+
+    pub fn batch_limits(&self) -> BatchLimits {
+        self.limits
+    }
+
+    pub fn set_batch_limits(&mut self, limits: BatchLimits) -> Result<()> {
+        if limits.encode_frames == 0 || limits.prefill_queries == 0 {
+            return Err(ModelError::InvalidConfig(
+                "batch limits must be at least 1".into(),
+            ));
+        }
+        self.limits = limits;
+        Ok(())
     }
 
     pub fn device(&self) -> &Device {
@@ -452,8 +508,20 @@ impl RthModel {
             .reshape((b, g * g, 3 * p * p))?)
     }
 
-    /// The ViT and the image positions of the encoder for a batch of frames.
+    /// The ViT and the image positions of the encoder for a batch of frames
+    /// `[B, 3, S, S]`, run in chunks of at most [`BatchLimits::encode_frames`].
     pub fn encode_images(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
+        let batch = pixels.dim(0)?;
+        let chunk = self.limits.encode_frames;
+        let mut states = Vec::with_capacity(batch);
+        for start in (0..batch).step_by(chunk) {
+            let len = chunk.min(batch - start);
+            states.extend(self.encode_chunk(&pixels.narrow(0, start, len)?)?);
+        }
+        Ok(states)
+    }
+
+    fn encode_chunk(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
         let batch = pixels.dim(0)?;
         let mut x = self
             .patch_embed
@@ -497,9 +565,38 @@ impl RthModel {
             .collect()
     }
 
-    /// Runs the prompt positions of many queries at once (padded to the
-    /// longest prompt and masked), over their frames' shared image states.
+    /// Runs the prompt positions of many queries, over their frames' shared
+    /// image states. Queries are grouped by prompt length into chunks of at
+    /// most [`BatchLimits::prefill_queries`] whose longest prompt is at most
+    /// 1.25× their shortest, each padded to its longest prompt and masked;
+    /// results come back in input order.
     pub fn prefill(&self, items: &[PrefillItem<'_>]) -> Result<Vec<PrefilledQuery>> {
+        let mut order: Vec<usize> = (0..items.len()).collect();
+        order.sort_by_key(|&i| items[i].prompt.len());
+        let mut out: Vec<Option<PrefilledQuery>> = (0..items.len()).map(|_| None).collect();
+        for group in length_groups(
+            &order,
+            |i| items[i].prompt.len(),
+            self.limits.prefill_queries,
+        ) {
+            let chunk: Vec<PrefillItem> = group
+                .iter()
+                .map(|&i| PrefillItem {
+                    image: items[i].image,
+                    prompt: items[i].prompt,
+                })
+                .collect();
+            for (&i, q) in group.iter().zip(self.prefill_chunk(&chunk)?) {
+                out[i] = Some(q);
+            }
+        }
+        Ok(out
+            .into_iter()
+            .map(|q| q.expect("every item is in one chunk"))
+            .collect())
+    }
+
+    fn prefill_chunk(&self, items: &[PrefillItem<'_>]) -> Result<Vec<PrefilledQuery>> {
         if items.is_empty() {
             return Ok(vec![]);
         }
@@ -684,6 +781,20 @@ impl RthModel {
         Ok(self
             .lm_head
             .forward(&self.decoder_norm.forward(&x, self.kernels)?)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::length_groups;
+
+    #[test]
+    fn length_groups_bound_padding_and_size() {
+        let lens = [16, 16, 17, 20, 21, 24, 24, 24, 40];
+        let order: Vec<usize> = (0..lens.len()).collect();
+        let groups = length_groups(&order, |i| lens[i], 3);
+        assert_eq!(groups, vec![&[0, 1, 2][..], &[3, 4, 5], &[6, 7], &[8]]);
+        assert!(length_groups(&[], |i| i, 4).is_empty());
     }
 }
 

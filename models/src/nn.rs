@@ -127,6 +127,28 @@ pub fn attention(
     softmax_last_dim(&scores, kernels)?.matmul(v)
 }
 
+/// Attention of a single query position per row without per-head matmuls:
+/// `q` is `[B, H, 1, Dh]`, `k`/`v` `[B, H, T, Dh]`, `mask` broadcasts to
+/// `[B, H, 1, T]`. candle runs a batched matmul as one gemm call per
+/// (row, head); during decoding those calls are tiny and their count grows
+/// with the batch, so broadcast multiply-and-sum is much cheaper here.
+pub fn single_query_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let scale = 1.0 / (q.dim(D::Minus1)? as f64).sqrt();
+    // [B, H, T]
+    let mut scores = (k.broadcast_mul(&(q * scale)?)?.sum(D::Minus1)?).unsqueeze(2)?;
+    if let Some(mask) = mask {
+        scores = scores.broadcast_add(mask)?;
+    }
+    let weights = softmax_last_dim(&scores, kernels)?; // [B, H, 1, T]
+    weights.transpose(2, 3)?.broadcast_mul(v)?.sum_keepdim(2)
+}
+
 /// An additive mask row from a validity list: 0 where valid, -inf elsewhere.
 pub fn additive_mask(valid: &[bool]) -> Vec<f32> {
     valid
@@ -135,22 +157,50 @@ pub fn additive_mask(valid: &[bool]) -> Vec<f32> {
         .collect()
 }
 
+/// The MLP nonlinearity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// `x · σ(1.702 x)` (CLIP's ViT). Measured here 1.7× faster for a whole
+    /// encode than `gelu_tanh`, whose per-element `tanhf` dominated the profile.
+    QuickGelu,
+    /// GELU with the tanh approximation.
+    GeluTanh,
+}
+
+impl Activation {
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::QuickGelu => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
+            Activation::GeluTanh => x.gelu(),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Mlp {
     fc1: Linear,
     fc2: Linear,
+    activation: Activation,
 }
 
 impl Mlp {
-    pub fn new(vb: VarBuilder, width: usize, hidden: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        width: usize,
+        hidden: usize,
+        activation: Activation,
+    ) -> Result<Self> {
         Ok(Self {
             fc1: Linear::new(vb.pp("fc1"), width, hidden)?,
             fc2: Linear::new(vb.pp("fc2"), hidden, width)?,
+            activation,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2
+            .forward(&self.activation.apply(&self.fc1.forward(x)?)?)
     }
 }
 
@@ -213,6 +263,28 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(diff < 1e-6, "softmax differs by {diff}");
+    }
+
+    #[test]
+    fn single_query_attention_matches_matmul_attention() {
+        let dev = Device::Cpu;
+        let q = Tensor::randn(0f32, 1.0, (3, 2, 1, 8), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (3, 2, 5, 8), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (3, 2, 5, 8), &dev).unwrap();
+        let valid: Vec<bool> = (0..15).map(|i| i % 5 != 3).collect();
+        let mask = Tensor::from_vec(additive_mask(&valid), (3, 1, 1, 5), &dev).unwrap();
+        let a = attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
+        let b = single_query_attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
+        assert_eq!(a.dims(), b.dims());
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "{diff}");
     }
 
     #[test]
