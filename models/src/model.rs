@@ -784,20 +784,6 @@ impl RthModel {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::length_groups;
-
-    #[test]
-    fn length_groups_bound_padding_and_size() {
-        let lens = [16, 16, 17, 20, 21, 24, 24, 24, 40];
-        let order: Vec<usize> = (0..lens.len()).collect();
-        let groups = length_groups(&order, |i| lens[i], 3);
-        assert_eq!(groups, vec![&[0, 1, 2][..], &[3, 4, 5], &[6, 7], &[8]]);
-        assert!(length_groups(&[], |i| i, 4).is_empty());
-    }
-}
-
 impl ArchConfig {
     fn block_flops(&self, queries: f64, keys: f64) -> f64 {
         let (d, m) = (self.width as f64, self.mlp_dim as f64);
@@ -830,5 +816,19 @@ impl ArchConfig {
         let per_layer =
             self.block_flops(1.0, self_len as f64) + 2.0 * d * d * 2.0 + 4.0 * cross_len as f64 * d;
         self.decoder_layers as f64 * per_layer + 2.0 * d * self.vocab_size as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::length_groups;
+
+    #[test]
+    fn length_groups_bound_padding_and_size() {
+        let lens = [16, 16, 17, 20, 21, 24, 24, 24, 40];
+        let order: Vec<usize> = (0..lens.len()).collect();
+        let groups = length_groups(&order, |i| lens[i], 3);
+        assert_eq!(groups, vec![&[0, 1, 2][..], &[3, 4, 5], &[6, 7], &[8]]);
+        assert!(length_groups(&[], |i| i, 4).is_empty());
     }
 }
