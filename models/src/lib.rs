@@ -15,6 +15,7 @@
 pub mod action;
 pub mod checkpoint;
 pub mod config;
+pub mod corrections;
 pub mod decoding;
 pub mod error;
 pub mod image_input;

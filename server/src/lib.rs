@@ -1,1 +1,213 @@
-//! The rth network service. Placeholder until the server issue lands.
+//! `rth-server`: the network service for RT-H policies.
+//!
+//! A request's way through the code: wire (`grpc.rs`, `http.rs`) →
+//! validation (`validation.rs`, a [`validation::ValidStep`]) → session
+//! (`sessions.rs`) → querying mode (`step.rs`) → scheduler queue and model
+//! thread (`engine.rs`: shared image state → prefill → continuous-batch
+//! decoding) → detokenized action → response. Corrected steps are recorded
+//! by `recorder.rs` before the response is sent. Metrics are declared in
+//! `metrics.rs`; errors map to gRPC and HTTP codes in `error.rs`.
+
+pub mod app;
+pub mod auth;
+pub mod config;
+pub mod embedded;
+pub mod engine;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod recorder;
+pub mod sessions;
+pub mod step;
+pub mod validation;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use candle_core::Device;
+use rth_proto::v1::policy_server::PolicyServer;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+
+use crate::app::AppState;
+use crate::auth::Auth;
+use crate::config::ServerConfig;
+use crate::engine::{Engine, EngineConfig};
+use crate::recorder::CorrectionRecorder;
+use crate::sessions::SessionStore;
+
+/// A running server: its bound addresses and a way to stop it.
+pub struct RunningServer {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub app: Arc<AppState>,
+    shutdown: watch::Sender<bool>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl RunningServer {
+    /// Stops accepting requests, ends open streams, and waits (at most
+    /// 10 s) for in-flight requests to finish.
+    pub async fn shutdown(self) {
+        let _ = self.shutdown.send(true);
+        for mut t in self.tasks {
+            if tokio::time::timeout(Duration::from_secs(10), &mut t)
+                .await
+                .is_err()
+            {
+                t.abort();
+            }
+        }
+    }
+
+    /// Waits until the model has warmed up.
+    pub async fn wait_ready(&self, timeout: Duration) -> anyhow::Result<()> {
+        let until = Instant::now() + timeout;
+        while !self.app.engine.is_ready() {
+            anyhow::ensure!(
+                Instant::now() < until,
+                "the model did not warm up in {timeout:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        Ok(())
+    }
+}
+
+/// Loads the checkpoint, starts the model thread, binds both listeners and serves.
+pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
+    let metrics = metrics::install();
+    let files = match &config.checkpoint {
+        Some(dir) => rth_models::CheckpointFiles::read_dir(dir)?,
+        None => embedded::default_checkpoint(),
+    };
+    let policy =
+        Arc::new(rth_models::load_policy(&files, &Device::Cpu).context("loading the checkpoint")?);
+    if !policy.config.trained {
+        tracing::warn!(
+            "checkpoint {} is UNTRAINED: its motions and actions are meaningless",
+            policy.config.name
+        );
+    }
+    let engine = Engine::start(
+        policy.clone(),
+        EngineConfig {
+            max_batch: config.max_batch,
+            max_wait: Duration::from_millis(config.max_wait_ms),
+            queue_capacity: config.queue_capacity,
+            threads: config.threads,
+        },
+    )?;
+    let auth = Auth::new(config.tokens()?);
+    let (shutdown, stop) = watch::channel(false);
+    let app = Arc::new(AppState {
+        policy,
+        engine,
+        sessions: SessionStore::new(Duration::from_secs(config.session_idle_secs)),
+        recorder: CorrectionRecorder::open(&config.corrections)?,
+        auth: auth.clone(),
+        default_deadline: config.default_deadline(),
+        allow_free_text_corrections: config.allow_free_text_corrections,
+        max_body_bytes: config.max_body_bytes,
+        stopping: stop.clone(),
+    });
+    let grpc_listener = TcpListener::bind(config.grpc_addr)
+        .await
+        .with_context(|| format!("binding gRPC on {}", config.grpc_addr))?;
+    let http_listener = TcpListener::bind(config.http_addr)
+        .await
+        .with_context(|| format!("binding HTTP on {}", config.http_addr))?;
+    let grpc_addr = grpc_listener.local_addr()?;
+    let http_addr = http_listener.local_addr()?;
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(rth_proto::v1::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let grpc_auth = auth.clone();
+    let policy_service = tonic::service::interceptor::InterceptedService::new(
+        PolicyServer::new(grpc::GrpcService { app: app.clone() })
+            .max_decoding_message_size(config.max_body_bytes),
+        move |req: tonic::Request<()>| {
+            let header = req
+                .metadata()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
+            if grpc_auth.allows(header) {
+                Ok(req)
+            } else {
+                Err(tonic::Status::from(error::ServeError::Unauthenticated))
+            }
+        },
+    );
+    let mut grpc_stop = stop.clone();
+    let grpc_task = tokio::spawn(async move {
+        let served = tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(policy_service)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+                async move {
+                    let _ = grpc_stop.wait_for(|s| *s).await;
+                },
+            )
+            .await;
+        if let Err(e) = served {
+            tracing::error!("gRPC server failed: {e}");
+        }
+    });
+    let router = http::router(app.clone(), metrics);
+    let mut http_stop = stop.clone();
+    let http_task = tokio::spawn(async move {
+        let served = axum::serve(http_listener, router)
+            .with_graceful_shutdown(async move {
+                let _ = http_stop.wait_for(|s| *s).await;
+            })
+            .await;
+        if let Err(e) = served {
+            tracing::error!("HTTP server failed: {e}");
+        }
+    });
+    // Health turns SERVING once the model has warmed up.
+    let ready_app = app.clone();
+    let health_task = tokio::spawn(async move {
+        let became_ready = async {
+            while !ready_app.engine.is_ready() {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::select! {
+            _ = became_ready => health.set_serving::<PolicyServer<grpc::GrpcService>>().await,
+            _ = ready_app.stopped() => {}
+        }
+    });
+    // Sessions idle past their timeout are dropped.
+    let sweep_app = app.clone();
+    let mut sweep_stop = stop.clone();
+    let sweep_task = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {
+                    let gone = sweep_app.sessions.expire_idle(Instant::now());
+                    if gone > 0 {
+                        tracing::info!("expired {gone} idle sessions");
+                    }
+                }
+                _ = sweep_stop.wait_for(|s| *s) => break,
+            }
+        }
+    });
+    tracing::info!(%grpc_addr, %http_addr, "serving");
+    Ok(RunningServer {
+        grpc_addr,
+        http_addr,
+        app,
+        shutdown,
+        tasks: vec![grpc_task, http_task, health_task, sweep_task],
+    })
+}

@@ -1,0 +1,92 @@
+//! Every metric the server exports, declared once with its description and
+//! buckets (1 ms to 2 s, for control loops).
+
+use std::sync::OnceLock;
+
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+pub const STEP_DURATION: &str = "rth_step_duration_seconds";
+pub const QUERY_DURATION: &str = "rth_query_duration_seconds";
+pub const QUEUE_WAIT: &str = "rth_queue_wait_seconds";
+pub const BATCH_SIZE: &str = "rth_batch_size";
+pub const QUEUE_DEPTH: &str = "rth_queue_depth";
+pub const ACTIVE_SESSIONS: &str = "rth_active_sessions";
+pub const DECODED_TOKENS: &str = "rth_decoded_tokens_total";
+pub const CORRECTIONS: &str = "rth_corrections_total";
+pub const DROPPED_EXPIRED: &str = "rth_dropped_expired_total";
+pub const REJECTED_OVERLOAD: &str = "rth_rejected_overload_total";
+pub const ERRORS: &str = "rth_errors_total";
+pub const BATCH_DECISIONS: &str = "rth_batch_decisions_total";
+pub const MODEL_ROUNDS: &str = "rth_model_rounds_total";
+
+const LATENCY_BUCKETS: &[f64] = &[
+    0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
+
+/// Installs the process-wide Prometheus recorder once and returns its handle.
+pub fn install() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let handle = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+                .expect("buckets are non-empty")
+                .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
+                .expect("buckets are non-empty")
+                .install_recorder()
+                .expect("no other metrics recorder is installed");
+            describe();
+            handle
+        })
+        .clone()
+}
+
+fn describe() {
+    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+    describe_histogram!(
+        STEP_DURATION,
+        Unit::Seconds,
+        "Server time of one robot step, by querying mode"
+    );
+    describe_histogram!(
+        QUERY_DURATION,
+        Unit::Seconds,
+        "Model time of a frame's queries, by query kind (motion, action)"
+    );
+    describe_histogram!(
+        QUEUE_WAIT,
+        Unit::Seconds,
+        "Time a frame's queries waited in the scheduler queue"
+    );
+    describe_histogram!(BATCH_SIZE, Unit::Count, "Rows in each batched decode step");
+    describe_gauge!(
+        QUEUE_DEPTH,
+        Unit::Count,
+        "Frame jobs waiting for the model thread"
+    );
+    describe_gauge!(ACTIVE_SESSIONS, Unit::Count, "Sessions not yet expired");
+    describe_counter!(DECODED_TOKENS, Unit::Count, "Tokens decoded");
+    describe_counter!(CORRECTIONS, Unit::Count, "Corrected steps recorded");
+    describe_counter!(
+        DROPPED_EXPIRED,
+        Unit::Count,
+        "Frame jobs dropped because their deadline passed before a model round"
+    );
+    describe_counter!(
+        REJECTED_OVERLOAD,
+        Unit::Count,
+        "Requests rejected because the queue was full"
+    );
+    describe_counter!(ERRORS, Unit::Count, "Errors returned, by code");
+    describe_counter!(
+        BATCH_DECISIONS,
+        Unit::Count,
+        "Batch formations, by reason (full, wait_expired, idle, joined)"
+    );
+    describe_counter!(
+        MODEL_ROUNDS,
+        Unit::Count,
+        "Model rounds run for steps, by mode"
+    );
+}

@@ -1,0 +1,250 @@
+//! Sessions: one per robot, created on its first step, expired after an idle
+//! time. A session keeps its step index, the motion predicted for its next
+//! step, its operator correction, and a broadcast of its steps for watchers.
+//! Steps of one session run one at a time; a step that arrives while the
+//! previous one (and so its motion query) is still running waits for it.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::broadcast;
+
+/// An operator's motion override.
+#[derive(Debug, Clone)]
+pub struct Correction {
+    pub motion: String,
+    pub steps_left: Option<u32>,
+    pub expires_at: Option<Instant>,
+}
+
+impl Correction {
+    pub fn is_expired(&self, now: Instant) -> bool {
+        self.steps_left == Some(0) || self.expires_at.is_some_and(|t| now >= t)
+    }
+}
+
+/// What a client or console sees of a correction.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CorrectionView {
+    pub session_id: String,
+    pub active: bool,
+    pub motion: String,
+    pub steps_left: u32,
+    pub seconds_left: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct SessionState {
+    pub episode_id: String,
+    pub task: String,
+    pub step_index: u64,
+    pub next_motion: Option<String>,
+    /// Last motion a motion query produced (fixed-frequency mode reuses it).
+    pub last_predicted: Option<String>,
+    pub correction: Option<Correction>,
+}
+
+impl SessionState {
+    /// The active correction, dropping it first if it has expired.
+    pub fn active_correction(&mut self, now: Instant) -> Option<String> {
+        if self.correction.as_ref().is_some_and(|c| c.is_expired(now)) {
+            self.correction = None;
+        }
+        self.correction.as_ref().map(|c| c.motion.clone())
+    }
+}
+
+/// One step as watchers see it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionEvent {
+    pub session_id: String,
+    pub episode_id: String,
+    pub step_index: u64,
+    pub task: String,
+    pub predicted_motion: String,
+    pub motion_used: String,
+    pub action: Vec<(String, f32)>,
+    pub correction_active: bool,
+    pub correction: String,
+    pub server_time_unix_us: u64,
+    pub snapshot: bool,
+}
+
+pub struct Session {
+    pub id: String,
+    /// Held for the whole of a step, so a session's steps run in order.
+    pub step_lock: tokio::sync::Mutex<()>,
+    /// Never held across an await.
+    pub state: Mutex<SessionState>,
+    pub events: broadcast::Sender<SessionEvent>,
+    last_seen: Mutex<Instant>,
+}
+
+impl Session {
+    pub fn touch(&self) {
+        *self.last_seen.lock().expect("not poisoned") = Instant::now();
+    }
+
+    /// The session's state as the first event a watcher gets.
+    pub fn snapshot_event(&self, now: Instant, server_time_unix_us: u64) -> SessionEvent {
+        let mut state = self.state.lock().expect("not poisoned");
+        let correction = state.active_correction(now).unwrap_or_default();
+        SessionEvent {
+            session_id: self.id.clone(),
+            episode_id: state.episode_id.clone(),
+            step_index: state.step_index,
+            task: state.task.clone(),
+            predicted_motion: state.next_motion.clone().unwrap_or_default(),
+            motion_used: String::new(),
+            action: vec![],
+            correction_active: !correction.is_empty(),
+            correction,
+            server_time_unix_us,
+            snapshot: true,
+        }
+    }
+
+    /// The snapshot, then every step as it happens.
+    pub fn watch(&self) -> impl tokio_stream::Stream<Item = SessionEvent> + Send + 'static {
+        use tokio_stream::StreamExt;
+        let updates = tokio_stream::wrappers::BroadcastStream::new(self.events.subscribe())
+            .filter_map(|e| e.ok());
+        let first = self.snapshot_event(Instant::now(), crate::step::unix_us());
+        tokio_stream::once(first).chain(updates)
+    }
+
+    pub fn correction_view(&self, now: Instant) -> CorrectionView {
+        let mut state = self.state.lock().expect("not poisoned");
+        state.active_correction(now);
+        correction_view(&self.id, state.correction.as_ref(), now)
+    }
+}
+
+pub fn correction_view(session_id: &str, c: Option<&Correction>, now: Instant) -> CorrectionView {
+    CorrectionView {
+        session_id: session_id.to_string(),
+        active: c.is_some(),
+        motion: c.map(|c| c.motion.clone()).unwrap_or_default(),
+        steps_left: c.and_then(|c| c.steps_left).unwrap_or(0),
+        seconds_left: c
+            .and_then(|c| c.expires_at)
+            .map_or(0.0, |t| t.saturating_duration_since(now).as_secs_f64()),
+    }
+}
+
+pub struct SessionStore {
+    sessions: Mutex<HashMap<String, Arc<Session>>>,
+    idle_timeout: Duration,
+}
+
+impl SessionStore {
+    pub fn new(idle_timeout: Duration) -> Self {
+        Self {
+            sessions: Mutex::new(HashMap::new()),
+            idle_timeout,
+        }
+    }
+
+    pub fn get_or_create(&self, id: &str) -> Arc<Session> {
+        let mut sessions = self.sessions.lock().expect("not poisoned");
+        let session = sessions
+            .entry(id.to_string())
+            .or_insert_with(|| {
+                Arc::new(Session {
+                    id: id.to_string(),
+                    step_lock: tokio::sync::Mutex::new(()),
+                    state: Mutex::new(SessionState::default()),
+                    events: broadcast::channel(256).0,
+                    last_seen: Mutex::new(Instant::now()),
+                })
+            })
+            .clone();
+        metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
+        session.touch();
+        session
+    }
+
+    pub fn get(&self, id: &str) -> Option<Arc<Session>> {
+        self.sessions.lock().expect("not poisoned").get(id).cloned()
+    }
+
+    pub fn len(&self) -> usize {
+        self.sessions.lock().expect("not poisoned").len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Drops sessions idle longer than the timeout that nobody is stepping or
+    /// watching; returns how many went.
+    pub fn expire_idle(&self, now: Instant) -> usize {
+        let mut sessions = self.sessions.lock().expect("not poisoned");
+        let before = sessions.len();
+        sessions.retain(|_, s| {
+            let idle = now.saturating_duration_since(*s.last_seen.lock().expect("not poisoned"));
+            idle < self.idle_timeout || Arc::strong_count(s) > 1
+        });
+        metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
+        before - sessions.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn idle_sessions_expire_and_busy_ones_stay() {
+        let store = SessionStore::new(Duration::from_secs(10));
+        let held = store.get_or_create("a");
+        store.get_or_create("b");
+        let later = Instant::now() + Duration::from_secs(11);
+        assert_eq!(store.expire_idle(later), 1);
+        assert!(store.get("a").is_some() && store.get("b").is_none());
+        drop(held);
+        assert_eq!(store.expire_idle(later), 1);
+        assert!(store.is_empty());
+    }
+
+    #[tokio::test]
+    async fn watchers_get_a_snapshot_then_every_step() {
+        use tokio_stream::StreamExt;
+        let store = SessionStore::new(Duration::from_secs(10));
+        let session = store.get_or_create("w");
+        let mut events = Box::pin(session.watch());
+        assert!(events.next().await.unwrap().snapshot);
+        let mut step = session.snapshot_event(Instant::now(), 0);
+        step.snapshot = false;
+        step.step_index = 4;
+        session.events.send(step).unwrap();
+        let got = tokio::time::timeout(Duration::from_secs(5), events.next())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!((got.snapshot, got.step_index), (false, 4));
+    }
+
+    #[test]
+    fn corrections_expire_by_steps_or_time() {
+        let now = Instant::now();
+        let mut s = SessionState {
+            correction: Some(Correction {
+                motion: "move arm left".into(),
+                steps_left: Some(0),
+                expires_at: None,
+            }),
+            ..Default::default()
+        };
+        assert_eq!(s.active_correction(now), None);
+        s.correction = Some(Correction {
+            motion: "move arm left".into(),
+            steps_left: None,
+            expires_at: Some(now + Duration::from_secs(1)),
+        });
+        assert_eq!(s.active_correction(now).as_deref(), Some("move arm left"));
+        assert_eq!(s.active_correction(now + Duration::from_secs(2)), None);
+    }
+}

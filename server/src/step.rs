@@ -1,0 +1,330 @@
+//! One robot step: the querying mode decides which queries run in which
+//! model round; the session supplies the previous motion or the operator's
+//! correction; a corrected step is recorded before it is acknowledged.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use candle_core::Tensor;
+use rth_models::corrections::{CorrectionMeta, CorrectionRecord};
+use rth_models::decoding::QueryKind;
+use serde::Serialize;
+
+use crate::app::AppState;
+use crate::engine::{FrameJob, QuerySpec};
+use crate::error::ServeError;
+use crate::metrics as m;
+use crate::sessions::SessionEvent;
+use crate::validation::{Mode, ResumeState, ValidStep};
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StepTimings {
+    pub queue_wait_ms: f64,
+    pub model_ms: f64,
+    pub total_ms: f64,
+    pub batch_sizes: Vec<u32>,
+    pub model_rounds: u32,
+}
+
+/// A finished step, for either API to render.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepOutcome {
+    pub session_id: String,
+    pub episode_id: String,
+    pub step_index: u64,
+    pub action: Vec<(String, f32)>,
+    pub action_tokens: Vec<u32>,
+    pub motion_used: String,
+    pub predicted_motion: String,
+    pub correction_active: bool,
+    pub mode: &'static str,
+    pub timings: StepTimings,
+    pub state: ResumeState,
+    pub client_time_unix_us: u64,
+}
+
+/// No step finishes faster than this; a shorter deadline is refused at once.
+pub const MIN_DEADLINE: Duration = Duration::from_millis(1);
+
+/// Refuses a deadline too short to meet before any work is spent on it.
+pub fn check_deadline(deadline: Duration) -> Result<(), ServeError> {
+    if deadline < MIN_DEADLINE {
+        metrics::counter!(m::DROPPED_EXPIRED).increment(1);
+        return Err(ServeError::DeadlineExceeded);
+    }
+    Ok(())
+}
+
+pub fn unix_us() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
+
+/// Runs queries over one frame in one model round.
+struct Rounds<'a> {
+    app: &'a AppState,
+    pixels: &'a Tensor,
+    deadline: Instant,
+    timings: StepTimings,
+}
+
+impl Rounds<'_> {
+    async fn run(&mut self, queries: Vec<QuerySpec>) -> Result<Vec<Vec<u32>>, ServeError> {
+        let result = self
+            .app
+            .engine
+            .run(FrameJob {
+                pixels: self.pixels.clone(),
+                queries,
+                deadline: self.deadline,
+            })
+            .await?;
+        self.timings.queue_wait_ms += result.queue_wait.as_secs_f64() * 1e3;
+        self.timings.model_ms += result.model_time.as_secs_f64() * 1e3;
+        self.timings.batch_sizes.extend(&result.batch_sizes);
+        self.timings.model_rounds += 1;
+        Ok(result.tokens)
+    }
+
+    fn motion(&self, task: &str) -> Result<QuerySpec, ServeError> {
+        Ok(QuerySpec {
+            kind: QueryKind::Motion,
+            prompt: self
+                .app
+                .policy
+                .motion_prompt(task)
+                .map_err(|e| ServeError::from_model("task", e))?,
+        })
+    }
+
+    fn action(&self, task: &str, motion: &str) -> Result<QuerySpec, ServeError> {
+        Ok(QuerySpec {
+            kind: QueryKind::Action,
+            prompt: self
+                .app
+                .policy
+                .action_prompt(task, motion)
+                .map_err(|e| ServeError::from_model("task", e))?,
+        })
+    }
+
+    fn flat(&self, task: &str) -> Result<QuerySpec, ServeError> {
+        Ok(QuerySpec {
+            kind: QueryKind::Action,
+            prompt: self
+                .app
+                .policy
+                .flat_prompt(task)
+                .map_err(|e| ServeError::from_model("task", e))?,
+        })
+    }
+
+    fn text(&self, tokens: &[u32]) -> Result<String, ServeError> {
+        self.app
+            .policy
+            .motion_text(tokens)
+            .map_err(|e| ServeError::Internal(e.to_string()))
+    }
+
+    /// Motion query alone, then the action query with `correction` or that motion.
+    async fn motion_then_action(
+        &mut self,
+        task: &str,
+        correction: Option<&str>,
+    ) -> Result<(Vec<u32>, String, String), ServeError> {
+        let predicted = self.run(vec![self.motion(task)?]).await?.remove(0);
+        let predicted = self.text(&predicted)?;
+        let used = correction.unwrap_or(&predicted).to_string();
+        let action = self.run(vec![self.action(task, &used)?]).await?.remove(0);
+        Ok((action, used, predicted))
+    }
+}
+
+pub async fn run_step(
+    app: &Arc<AppState>,
+    step: ValidStep,
+    deadline: Duration,
+) -> Result<StepOutcome, ServeError> {
+    let started = Instant::now();
+    let session = app.sessions.get_or_create(&step.session_id);
+    let _in_order = session.step_lock.lock().await;
+    // Read the session; nothing is written back unless the step succeeds.
+    let (step_index, previous, last_predicted, correction) = {
+        let mut state = session.state.lock().expect("not poisoned");
+        let correction = state.active_correction(Instant::now());
+        let fresh = state.step_index == 0 && state.next_motion.is_none();
+        let resume = step
+            .resume
+            .as_ref()
+            .filter(|r| fresh && r.episode_id == step.episode_id);
+        if let Some(r) = resume {
+            // A session new to this replica continues where the client says it was.
+            let motion = Some(r.next_motion.clone()).filter(|m| !m.is_empty());
+            (r.step_index, motion.clone(), motion, correction)
+        } else if state.episode_id == step.episode_id {
+            (
+                state.step_index,
+                state.next_motion.clone(),
+                state.last_predicted.clone(),
+                correction,
+            )
+        } else {
+            (0, None, None, correction)
+        }
+    };
+    let mut rounds = Rounds {
+        app,
+        pixels: &step.pixels,
+        deadline: started + deadline,
+        timings: StepTimings::default(),
+    };
+    let task = step.task.as_str();
+    let (action_tokens, motion_used, predicted) = match step.mode {
+        Mode::Flat => {
+            let action = rounds.run(vec![rounds.flat(task)?]).await?.remove(0);
+            (action, String::new(), String::new())
+        }
+        Mode::Sync => {
+            rounds
+                .motion_then_action(task, correction.as_deref())
+                .await?
+        }
+        Mode::Async => match correction.clone().or(previous) {
+            Some(used) => {
+                let queries = vec![rounds.action(task, &used)?, rounds.motion(task)?];
+                let mut out = rounds.run(queries).await?;
+                let predicted = rounds.text(&out[1])?;
+                (out.swap_remove(0), used, predicted)
+            }
+            // t = 0: no previous motion, so the motion query runs first; the
+            // next motion is predicted alongside the action.
+            None => {
+                let first = rounds.run(vec![rounds.motion(task)?]).await?.remove(0);
+                let used = rounds.text(&first)?;
+                let queries = vec![rounds.action(task, &used)?, rounds.motion(task)?];
+                let mut out = rounds.run(queries).await?;
+                let predicted = rounds.text(&out[1])?;
+                (out.swap_remove(0), used, predicted)
+            }
+        },
+        Mode::FixedFrequency(period) => {
+            match last_predicted.filter(|_| step_index % period as u64 != 0) {
+                Some(last) => {
+                    let used = correction.clone().unwrap_or(last.clone());
+                    let action = rounds
+                        .run(vec![rounds.action(task, &used)?])
+                        .await?
+                        .remove(0);
+                    (action, used, last)
+                }
+                None => {
+                    rounds
+                        .motion_then_action(task, correction.as_deref())
+                        .await?
+                }
+            }
+        }
+    };
+    let (bins, values) = app
+        .policy
+        .action_values(&action_tokens)
+        .map_err(|e| ServeError::Internal(e.to_string()))?;
+    let names = app.policy.actions.space().names();
+    let action: Vec<(String, f32)> = names.iter().map(|n| n.to_string()).zip(values).collect();
+    let correction_active = correction.is_some() && step.mode != Mode::Flat;
+
+    if correction_active {
+        record_correction(app, &step, step_index, &motion_used, &predicted).await?;
+    }
+    let next_index = step_index + 1;
+    {
+        let mut state = session.state.lock().expect("not poisoned");
+        state.episode_id = step.episode_id.clone();
+        state.task = step.task.clone();
+        state.step_index = next_index;
+        state.next_motion = Some(predicted.clone()).filter(|p| !p.is_empty());
+        state.last_predicted = state.next_motion.clone();
+        if correction_active {
+            if let Some(c) = state.correction.as_mut() {
+                if let Some(left) = c.steps_left.as_mut() {
+                    *left = left.saturating_sub(1);
+                }
+            }
+        }
+    }
+    let _ = session.events.send(SessionEvent {
+        session_id: step.session_id.clone(),
+        episode_id: step.episode_id.clone(),
+        step_index,
+        task: step.task.clone(),
+        predicted_motion: predicted.clone(),
+        motion_used: motion_used.clone(),
+        action: action.clone(),
+        correction_active,
+        correction: if correction_active {
+            motion_used.clone()
+        } else {
+            String::new()
+        },
+        server_time_unix_us: unix_us(),
+        snapshot: false,
+    });
+    let mut timings = rounds.timings;
+    timings.total_ms = started.elapsed().as_secs_f64() * 1e3;
+    metrics::histogram!(m::STEP_DURATION, "mode" => step.mode.name())
+        .record(started.elapsed().as_secs_f64());
+    metrics::counter!(m::MODEL_ROUNDS, "mode" => step.mode.name())
+        .increment(timings.model_rounds as u64);
+    Ok(StepOutcome {
+        state: ResumeState {
+            step_index: next_index,
+            next_motion: predicted.clone(),
+            episode_id: step.episode_id.clone(),
+        },
+        session_id: step.session_id,
+        episode_id: step.episode_id,
+        step_index,
+        action,
+        action_tokens: bins,
+        motion_used,
+        predicted_motion: predicted,
+        correction_active,
+        mode: step.mode.name(),
+        timings,
+        client_time_unix_us: step.client_time_unix_us,
+    })
+}
+
+/// Appends the corrected step with its frame and waits for the fsync.
+async fn record_correction(
+    app: &Arc<AppState>,
+    step: &ValidStep,
+    step_index: u64,
+    correction: &str,
+    predicted: &str,
+) -> Result<(), ServeError> {
+    let (format, width, height) = step.frame.describe();
+    let record = CorrectionRecord {
+        meta: CorrectionMeta {
+            session_id: step.session_id.clone(),
+            episode_id: step.episode_id.clone(),
+            step_index,
+            task: step.task.clone(),
+            correction: correction.to_string(),
+            predicted_motion: predicted.to_string(),
+            timestamp_unix_us: unix_us(),
+            frame_format: format.to_string(),
+            frame_width: width,
+            frame_height: height,
+        },
+        frame: step.frame.clone().into_bytes(),
+    };
+    let app = app.clone();
+    tokio::task::spawn_blocking(move || app.recorder.append(&record))
+        .await
+        .map_err(|e| ServeError::Internal(format!("recording task failed: {e}")))?
+        .map_err(|e| ServeError::Internal(format!("cannot record the correction: {e}")))?;
+    metrics::counter!(m::CORRECTIONS).increment(1);
+    Ok(())
+}

@@ -1,0 +1,272 @@
+//! Raw requests from either API become [`ValidStep`]s here: every field is
+//! checked (with an error naming it) and the frame is decoded and resized
+//! once, on a blocking thread. Nothing downstream re-checks.
+
+use std::sync::Arc;
+
+use candle_core::Tensor;
+use rth_models::{Frame, Policy};
+
+use crate::error::ServeError;
+
+pub const MAX_ID_LEN: usize = 128;
+pub const MAX_TASK_BYTES: usize = 1000;
+pub const MAX_PERIOD: u32 = 10_000;
+
+/// A frame as received, kept for the correction recording.
+#[derive(Debug, Clone)]
+pub enum FrameInput {
+    Encoded(Vec<u8>),
+    Raw {
+        data: Vec<u8>,
+        width: u32,
+        height: u32,
+    },
+}
+
+impl FrameInput {
+    pub fn as_frame(&self) -> Frame<'_> {
+        match self {
+            FrameInput::Encoded(bytes) => Frame::Encoded(bytes),
+            FrameInput::Raw {
+                data,
+                width,
+                height,
+            } => Frame::Rgb8 {
+                data,
+                width: *width,
+                height: *height,
+            },
+        }
+    }
+
+    /// (format, width, height) as the recording stores them.
+    pub fn describe(&self) -> (&'static str, u32, u32) {
+        match self {
+            FrameInput::Encoded(b) if b.starts_with(&[0xff, 0xd8]) => ("jpeg", 0, 0),
+            FrameInput::Encoded(_) => ("png", 0, 0),
+            FrameInput::Raw { width, height, .. } => ("rgb8", *width, *height),
+        }
+    }
+
+    pub fn into_bytes(self) -> Vec<u8> {
+        match self {
+            FrameInput::Encoded(b) => b,
+            FrameInput::Raw { data, .. } => data,
+        }
+    }
+}
+
+/// How a step uses the two queries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Async,
+    Sync,
+    FixedFrequency(u32),
+    Flat,
+}
+
+impl Mode {
+    /// From a mode name and a period (for fixed frequency).
+    pub fn parse(name: &str, period: u32) -> Result<Self, ServeError> {
+        let mode = match name {
+            "" | "async" => Mode::Async,
+            "sync" => Mode::Sync,
+            "flat" => Mode::Flat,
+            "fixed_frequency" => Mode::FixedFrequency(period),
+            other => {
+                return Err(ServeError::invalid(
+                    "mode",
+                    format!("unknown mode {other:?}; use async, sync, fixed_frequency or flat"),
+                ))
+            }
+        };
+        mode.check_period()
+    }
+
+    fn check_period(self) -> Result<Self, ServeError> {
+        if let Mode::FixedFrequency(p) = self {
+            if p == 0 || p > MAX_PERIOD {
+                return Err(ServeError::invalid(
+                    "period",
+                    format!("fixed_frequency needs a period in 1..={MAX_PERIOD}, got {p}"),
+                ));
+            }
+        }
+        Ok(self)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Async => "async",
+            Mode::Sync => "sync",
+            Mode::FixedFrequency(_) => "fixed_frequency",
+            Mode::Flat => "flat",
+        }
+    }
+}
+
+/// State a client carries from one replica to another.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ResumeState {
+    pub step_index: u64,
+    pub next_motion: String,
+    pub episode_id: String,
+}
+
+/// A step request off the wire, before checking.
+pub struct RawStep {
+    pub session_id: String,
+    pub episode_id: String,
+    pub task: String,
+    pub frame: Option<FrameInput>,
+    pub mode: Mode,
+    pub client_time_unix_us: u64,
+    pub resume: Option<ResumeState>,
+}
+
+/// A checked step: ids and task bounded, frame decoded into model pixels.
+pub struct ValidStep {
+    pub session_id: String,
+    pub episode_id: String,
+    pub task: String,
+    pub frame: FrameInput,
+    pub pixels: Tensor,
+    pub mode: Mode,
+    pub client_time_unix_us: u64,
+    pub resume: Option<ResumeState>,
+}
+
+pub fn check_id(field: &'static str, id: &str, required: bool) -> Result<(), ServeError> {
+    if id.is_empty() {
+        if required {
+            return Err(ServeError::invalid(field, "is empty"));
+        }
+        return Ok(());
+    }
+    if id.len() > MAX_ID_LEN {
+        return Err(ServeError::invalid(
+            field,
+            format!("is longer than {MAX_ID_LEN} bytes"),
+        ));
+    }
+    if !id
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b"._:-".contains(&b))
+    {
+        return Err(ServeError::invalid(
+            field,
+            "may contain only letters, digits and . _ : -",
+        ));
+    }
+    Ok(())
+}
+
+pub fn check_task(task: &str) -> Result<(), ServeError> {
+    if task.trim().is_empty() {
+        return Err(ServeError::invalid("task", "is empty"));
+    }
+    if task.len() > MAX_TASK_BYTES {
+        return Err(ServeError::invalid(
+            "task",
+            format!(
+                "is {} bytes, at most {MAX_TASK_BYTES} are accepted",
+                task.len()
+            ),
+        ));
+    }
+    if task.chars().any(char::is_control) {
+        return Err(ServeError::invalid("task", "contains control characters"));
+    }
+    Ok(())
+}
+
+/// Decodes and resizes a frame on a blocking thread.
+pub async fn frame_pixels(
+    policy: &Arc<Policy>,
+    frame: FrameInput,
+) -> Result<(FrameInput, Tensor), ServeError> {
+    let policy = policy.clone();
+    tokio::task::spawn_blocking(move || {
+        let pixels = policy.frame_pixels(frame.as_frame());
+        (frame, pixels)
+    })
+    .await
+    .map_err(|e| ServeError::Internal(format!("frame decoding task failed: {e}")))
+    .and_then(|(frame, pixels)| {
+        Ok((
+            frame,
+            pixels.map_err(|e| ServeError::from_model("frame", e))?,
+        ))
+    })
+}
+
+pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidStep, ServeError> {
+    check_id("session_id", &raw.session_id, true)?;
+    check_id("episode_id", &raw.episode_id, false)?;
+    check_task(&raw.task)?;
+    let mode = raw.mode.check_period()?;
+    if let Some(r) = &raw.resume {
+        check_id("resume.episode_id", &r.episode_id, false)?;
+        if !r.next_motion.is_empty() {
+            policy
+                .labeler
+                .parse(&r.next_motion)
+                .map_err(|e| ServeError::invalid("resume.next_motion", e.to_string()))?;
+        }
+    }
+    let frame = raw
+        .frame
+        .ok_or_else(|| ServeError::invalid("frame", "is missing"))?;
+    let (frame, pixels) = frame_pixels(policy, frame).await?;
+    Ok(ValidStep {
+        session_id: raw.session_id,
+        episode_id: raw.episode_id,
+        task: raw.task,
+        frame,
+        pixels,
+        mode,
+        client_time_unix_us: raw.client_time_unix_us,
+        resume: raw.resume,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_and_tasks_are_bounded() {
+        assert!(check_id("session_id", "robot-7.arm:left_1", true).is_ok());
+        assert!(check_id("session_id", "", true)
+            .unwrap_err()
+            .to_string()
+            .contains("session_id"));
+        assert!(check_id("session_id", "a b", true).is_err());
+        assert!(check_id("episode_id", "", false).is_ok());
+        assert!(check_task("pick the red cube").is_ok());
+        assert!(check_task("   ").is_err());
+        assert!(check_task(&"x".repeat(10_000))
+            .unwrap_err()
+            .to_string()
+            .contains("task"));
+        assert!(check_task("pick\u{0}").is_err());
+    }
+
+    #[test]
+    fn modes_parse_and_check_their_period() {
+        assert_eq!(Mode::parse("", 0).unwrap(), Mode::Async);
+        assert_eq!(
+            Mode::parse("fixed_frequency", 4).unwrap(),
+            Mode::FixedFrequency(4)
+        );
+        assert!(Mode::parse("fixed_frequency", 0)
+            .unwrap_err()
+            .to_string()
+            .contains("period"));
+        assert!(Mode::parse("turbo", 0)
+            .unwrap_err()
+            .to_string()
+            .contains("mode"));
+    }
+}

@@ -1,0 +1,729 @@
+//! The real server on 127.0.0.1 with ephemeral ports and the embedded
+//! checkpoint, exercised over real gRPC and HTTP.
+
+use std::io::Cursor;
+use std::time::Duration;
+
+use base64::Engine as _;
+use rth_proto::v1 as pb;
+use rth_proto::v1::policy_client::PolicyClient;
+use rth_server::config::ServerConfig;
+use rth_server::RunningServer;
+use tonic::transport::Channel;
+use tonic::Code;
+
+struct TestServer {
+    server: RunningServer,
+    dir: tempfile::TempDir,
+}
+
+impl TestServer {
+    async fn start(configure: impl FnOnce(&mut ServerConfig)) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = ServerConfig::for_tests(dir.path().join("corrections.rthc"));
+        cfg.max_wait_ms = 5;
+        configure(&mut cfg);
+        let server = rth_server::start(cfg).await.unwrap();
+        server.wait_ready(Duration::from_secs(60)).await.unwrap();
+        Self { server, dir }
+    }
+
+    async fn grpc(&self) -> PolicyClient<Channel> {
+        PolicyClient::connect(format!("http://{}", self.server.grpc_addr))
+            .await
+            .unwrap()
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.server.http_addr, path)
+    }
+}
+
+fn png(w: u32, h: u32, shade: u8) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 ^ shade, y as u8, shade]));
+    let mut out = Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+fn step_req(session: &str, mode: pb::QueryingMode) -> pb::StepRequest {
+    pb::StepRequest {
+        session_id: session.into(),
+        episode_id: "ep-1".into(),
+        task: "pick the red cube".into(),
+        frame: Some(pb::Frame {
+            image: Some(pb::frame::Image::Encoded(png(64, 48, 3))),
+        }),
+        mode: mode as i32,
+        ..Default::default()
+    }
+}
+
+fn metric_value(text: &str, name: &str) -> f64 {
+    text.lines()
+        .filter(|l| l.starts_with(name) && !l.starts_with('#'))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_step_stream_model_and_label() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    let model = c
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!model.trained, "the embedded checkpoint is untrained");
+    assert_eq!(model.action_space.len(), 8);
+    let r = c
+        .step(step_req("g1", pb::QueryingMode::Async))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.step_index, 0);
+    assert_eq!(r.action.len(), 8);
+    assert_eq!(r.action_tokens.len(), 8);
+    assert!(r.action_tokens.iter().all(|&b| b < 256));
+    assert_eq!(r.action[1].name, "x");
+
+    let reqs: Vec<pb::StepRequest> = (0..3)
+        .map(|_| step_req("g2", pb::QueryingMode::Async))
+        .collect();
+    let mut stream = c
+        .stream_steps(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut indices = vec![];
+    while let Some(r) = stream.message().await.unwrap() {
+        indices.push(r.step_index);
+    }
+    assert_eq!(indices, vec![0, 1, 2]);
+
+    let labels = c
+        .label(pb::LabelRequest {
+            actions: vec![pb::ActionVector {
+                values: vec![0.0, 0.04, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5],
+            }],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(labels.motions, vec!["move arm forward and close gripper"]);
+    let motions = c
+        .query_motions(pb::QueryMotionsRequest {
+            frame: Some(pb::Frame {
+                image: Some(pb::frame::Image::Encoded(png(32, 32, 9))),
+            }),
+            task: "pick the red cube".into(),
+            top_k: 3,
+            beam_width: 6,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(motions.motions.len(), 3);
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn async_uses_the_previous_prediction_in_one_round_and_sync_takes_two() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    let first = c
+        .step(step_req("a", pb::QueryingMode::Async))
+        .await
+        .unwrap()
+        .into_inner();
+    // t = 0 has no previous motion: the motion query runs first.
+    assert_eq!(first.timings.as_ref().unwrap().model_rounds, 2);
+    let mut previous = first.predicted_motion.clone();
+    for _ in 0..3 {
+        let r = c
+            .step(step_req("a", pb::QueryingMode::Async))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.motion_used, previous);
+        assert_eq!(r.timings.as_ref().unwrap().model_rounds, 1);
+        assert_eq!(r.state.as_ref().unwrap().next_motion, r.predicted_motion);
+        previous = r.predicted_motion;
+    }
+    let s = c
+        .step(step_req("b", pb::QueryingMode::Sync))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(s.timings.as_ref().unwrap().model_rounds, 2);
+    assert_eq!(s.motion_used, s.predicted_motion);
+    let f = c
+        .step(step_req("c", pb::QueryingMode::Flat))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(f.timings.as_ref().unwrap().model_rounds, 1);
+    assert!(f.motion_used.is_empty());
+    let mut ff = step_req("d", pb::QueryingMode::FixedFrequency);
+    ff.period = 3;
+    let rounds: Vec<u32> = {
+        let mut v = vec![];
+        for _ in 0..4 {
+            v.push(
+                c.step(ff.clone())
+                    .await
+                    .unwrap()
+                    .into_inner()
+                    .timings
+                    .unwrap()
+                    .model_rounds,
+            );
+        }
+        v
+    };
+    assert_eq!(rounds, vec![2, 1, 1, 2]);
+
+    // Resuming on another replica: a fresh session adopts the state it is sent.
+    let mut moved = step_req("moved", pb::QueryingMode::Async);
+    moved.resume = Some(pb::AsyncState {
+        step_index: 7,
+        next_motion: "move arm up".into(),
+        episode_id: "ep-1".into(),
+    });
+    let r = c.step(moved).await.unwrap().into_inner();
+    assert_eq!((r.step_index, r.motion_used.as_str()), (7, "move arm up"));
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn corrections_steer_expire_and_are_recorded_with_their_frames() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    c.step(step_req("op", pb::QueryingMode::Async))
+        .await
+        .unwrap();
+    let set = c
+        .set_correction(pb::SetCorrectionRequest {
+            session_id: "op".into(),
+            motion: "Move arm left".into(),
+            expire_after_steps: 2,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(set.active);
+    assert_eq!((set.motion.as_str(), set.steps_left), ("move arm left", 2));
+    let mut watch = c
+        .watch_session(pb::WatchSessionRequest {
+            session_id: "op".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let snapshot = watch.message().await.unwrap().unwrap();
+    assert!(snapshot.snapshot && snapshot.correction_active);
+    assert_eq!(
+        (snapshot.step_index, snapshot.correction.as_str()),
+        (1, "move arm left")
+    );
+    for _ in 0..2 {
+        let r = c
+            .step(step_req("op", pb::QueryingMode::Async))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(r.correction_active);
+        assert_eq!(r.motion_used, "move arm left");
+        assert!(
+            !r.predicted_motion.is_empty(),
+            "the policy's own motion is still predicted"
+        );
+    }
+    let after = c
+        .step(step_req("op", pb::QueryingMode::Async))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!after.correction_active, "expired after two steps");
+    let event = watch.message().await.unwrap().unwrap();
+    assert!(!event.snapshot);
+    assert_eq!(event.step_index, 1);
+    assert!(event.correction_active);
+    assert_eq!(event.motion_used, "move arm left");
+
+    let log =
+        rth_models::corrections::read_corrections(&t.dir.path().join("corrections.rthc")).unwrap();
+    assert_eq!(log.records.len(), 2);
+    assert_eq!(log.records[0].meta.correction, "move arm left");
+    assert_eq!(log.records[0].frame, png(64, 48, 3));
+    assert_eq!(log.records[0].meta.step_index, 1);
+
+    let err = c
+        .set_correction(pb::SetCorrectionRequest {
+            session_id: "op".into(),
+            motion: "dance wildly".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("motion"), "{}", err.message());
+    let cleared = c
+        .clear_correction(pb::ClearCorrectionRequest {
+            session_id: "op".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!cleared.active);
+    // Shutting down ends open watch streams instead of waiting on them.
+    t.server.shutdown().await;
+    let mut left = 0;
+    while let Ok(Some(_)) = watch.message().await {
+        left += 1;
+        assert!(left <= 2, "the watch stream did not end");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_sessions_share_batches() {
+    let t = TestServer::start(|cfg| cfg.max_wait_ms = 30).await;
+    let c = t.grpc().await;
+    let mut tasks = vec![];
+    for i in 0..8 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut biggest = 0;
+            for _ in 0..3 {
+                let r = c
+                    .step(step_req(&format!("robot-{i}"), pb::QueryingMode::Async))
+                    .await
+                    .unwrap()
+                    .into_inner();
+                biggest = biggest.max(
+                    r.timings
+                        .unwrap()
+                        .batch_sizes
+                        .into_iter()
+                        .max()
+                        .unwrap_or(0),
+                );
+            }
+            biggest
+        }));
+    }
+    let mut biggest = 0;
+    for task in tasks {
+        biggest = biggest.max(task.await.unwrap());
+    }
+    assert!(biggest > 2, "largest decode batch was {biggest}");
+    let metrics = reqwest::get(t.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metrics.contains("rth_batch_size"), "{metrics}");
+    assert!(metrics_value_present(&metrics, "rth_batch_decisions_total"));
+    t.server.shutdown().await;
+}
+
+fn metrics_value_present(text: &str, name: &str) -> bool {
+    metric_value(text, name) > 0.0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_steps_corrections_and_info() {
+    let t = TestServer::start(|_| {}).await;
+    let http = reqwest::Client::new();
+    assert_eq!(
+        http.get(t.url("/healthz")).send().await.unwrap().status(),
+        200
+    );
+    assert_eq!(
+        http.get(t.url("/readyz")).send().await.unwrap().status(),
+        200
+    );
+    let model: serde_json::Value = http
+        .get(t.url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["trained"], false);
+
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(png(40, 40, 1)).file_name("f.png"),
+        )
+        .text("task", "pick the red cube")
+        .text("mode", "sync");
+    let r = http
+        .post(t.url("/v1/sessions/h1/step"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["timings"]["model_rounds"], 2);
+    assert_eq!(body["action"].as_array().unwrap().len(), 8);
+
+    let json = serde_json::json!({
+        "task": "pick the red cube",
+        "image_base64": base64::engine::general_purpose::STANDARD.encode(png(40, 40, 2)),
+    });
+    let r = http
+        .post(t.url("/v1/sessions/h1/step"))
+        .json(&json)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["step_index"], 1);
+    let raw = serde_json::json!({
+        "task": "pick the red cube",
+        "raw": { "rgb8_base64": base64::engine::general_purpose::STANDARD.encode(vec![7u8; 8 * 6 * 3]), "width": 8, "height": 6 },
+    });
+    assert_eq!(
+        http.post(t.url("/v1/sessions/h1/step"))
+            .json(&raw)
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+
+    let r = http
+        .put(t.url("/v1/sessions/h1/correction"))
+        .json(&serde_json::json!({"motion": "close gripper", "expire_after_seconds": 30}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let session: serde_json::Value = http
+        .get(t.url("/v1/sessions/h1"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(session["correction"]["motion"], "close gripper");
+    assert_eq!(session["step_index"], 3);
+    assert_eq!(
+        http.delete(t.url("/v1/sessions/h1/correction"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    let labels: serde_json::Value = http
+        .post(t.url("/v1/label"))
+        .json(&serde_json::json!({"actions": [[0, 0, 0, 0.04, 0, 0, 0, 0]]}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(labels["motions"][0], "move arm up");
+    let openapi: serde_json::Value = http
+        .get(t.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(openapi["paths"]["/v1/sessions/{id}/step"].is_object());
+    assert_eq!(
+        http.get(t.url("/v1/sessions/nobody"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_inputs_get_clear_errors_and_the_server_keeps_serving() {
+    let t = TestServer::start(|cfg| cfg.max_body_bytes = 1 << 20).await;
+    let mut c = t.grpc().await;
+    c.step(step_req("victim", pb::QueryingMode::Async))
+        .await
+        .unwrap();
+    let before = c
+        .get_session(pb::GetSessionRequest {
+            session_id: "victim".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+
+    let with = |f: &dyn Fn(&mut pb::StepRequest)| {
+        let mut r = step_req("victim", pb::QueryingMode::Async);
+        f(&mut r);
+        r
+    };
+    let cases: Vec<(pb::StepRequest, &str)> = vec![
+        (
+            with(&|r| {
+                r.frame = Some(pb::Frame {
+                    image: Some(pb::frame::Image::Encoded(
+                        b"\x89PNG\r\n\x1a\nbroken".to_vec(),
+                    )),
+                })
+            }),
+            "frame",
+        ),
+        (
+            with(&|r| {
+                r.frame = Some(pb::Frame {
+                    image: Some(pb::frame::Image::Encoded(vec![])),
+                })
+            }),
+            "frame",
+        ),
+        (with(&|r| r.frame = None), "frame"),
+        (
+            with(&|r| {
+                r.frame = Some(pb::Frame {
+                    image: Some(pb::frame::Image::Raw(pb::RawImage {
+                        rgb8: vec![0; 10],
+                        width: 4,
+                        height: 4,
+                    })),
+                })
+            }),
+            "needs 48 bytes",
+        ),
+        (with(&|r| r.task = String::new()), "task"),
+        (with(&|r| r.task = "pick ".repeat(2000)), "task"),
+        (
+            with(&|r| r.task = "pick up the red cube and then ".repeat(5)),
+            "task",
+        ),
+        (with(&|r| r.mode = 99), "mode"),
+        (
+            with(&|r| {
+                r.mode = pb::QueryingMode::FixedFrequency as i32;
+                r.period = 0;
+            }),
+            "period",
+        ),
+        (with(&|r| r.session_id = "bad id!".into()), "session_id"),
+    ];
+    for (req, field) in cases {
+        let err = c.step(req).await.unwrap_err();
+        assert_eq!(
+            err.code(),
+            Code::InvalidArgument,
+            "{field}: {}",
+            err.message()
+        );
+        assert!(err.message().contains(field), "{field}: {}", err.message());
+    }
+    let after = c
+        .get_session(pb::GetSessionRequest {
+            session_id: "victim".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        before.step_index, after.step_index,
+        "bad requests changed no state"
+    );
+
+    let http = reqwest::Client::new();
+    let url = t.url("/v1/sessions/h2/step");
+    let r = http
+        .post(&url)
+        .body("task=pick")
+        .header("content-type", "text/plain")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+    let huge = serde_json::json!({"task": "pick", "image_base64": "A".repeat(2 << 20)});
+    let r = http.post(&url).json(&huge).send().await.unwrap();
+    assert_eq!(r.status(), 413);
+    let r = http
+        .post(&url)
+        .json(&serde_json::json!({"task": "pick", "mode": "turbo", "image_base64": ""}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let e: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["field"], "mode");
+    let r = http
+        .post(&url)
+        .header("content-type", "application/json")
+        .body("{not json")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http
+        .put(t.url("/v1/sessions/h2/correction"))
+        .json(&serde_json::json!({"motion": "move arm sideways"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let e: serde_json::Value = r.json().await.unwrap();
+    assert!(e["error"]["message"].as_str().unwrap().contains("sideways"));
+
+    // Still serving.
+    let ok = c
+        .step(step_req("victim", pb::QueryingMode::Async))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ok.step_index, before.step_index);
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_and_expired_deadlines_are_refused_and_counted() {
+    let t = TestServer::start(|cfg| {
+        cfg.queue_capacity = 1;
+        cfg.max_batch = 2;
+        cfg.max_wait_ms = 0;
+    })
+    .await;
+    let c = t.grpc().await;
+    let mut tasks = vec![];
+    for i in 0..32 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            c.step(step_req(&format!("load-{i}"), pb::QueryingMode::Sync))
+                .await
+        }));
+    }
+    let mut exhausted = 0;
+    for task in tasks {
+        match task.await.unwrap() {
+            Ok(_) => {}
+            Err(status) => {
+                assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+                assert!(status.metadata().get("retry-after-ms").is_some());
+                exhausted += 1;
+            }
+        }
+    }
+    assert!(
+        exhausted > 0,
+        "32 concurrent steps never filled a queue of 1"
+    );
+
+    let mut c = t.grpc().await;
+    let mut req = tonic::Request::new(step_req("late", pb::QueryingMode::Async));
+    req.set_timeout(Duration::from_micros(500));
+    let err = c.step(req).await.unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded);
+    let http = reqwest::Client::new();
+    let json = serde_json::json!({
+        "task": "pick the red cube",
+        "image_base64": base64::engine::general_purpose::STANDARD.encode(png(16, 16, 0)),
+    });
+    let r = http
+        .post(t.url("/v1/sessions/late/step"))
+        .header("x-rth-deadline-ms", "0")
+        .json(&json)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 504);
+    let metrics = http
+        .get(t.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metric_value(&metrics, "rth_dropped_expired_total") >= 2.0);
+    assert!(metric_value(&metrics, "rth_rejected_overload_total") >= 1.0);
+    let r = http
+        .post(t.url("/v1/sessions/busy/step"))
+        .json(&json)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_tokens_guard_both_apis_but_not_health() {
+    let t = TestServer::start(|cfg| cfg.auth_tokens = Some("tok-1,tok-2".into())).await;
+    let mut c = t.grpc().await;
+    let err = c.get_model(pb::GetModelRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let mut req = tonic::Request::new(pb::GetModelRequest {});
+    req.metadata_mut()
+        .insert("authorization", "Bearer tok-2".parse().unwrap());
+    assert!(c.get_model(req).await.is_ok());
+    let http = reqwest::Client::new();
+    assert_eq!(
+        http.get(t.url("/v1/model")).send().await.unwrap().status(),
+        401
+    );
+    assert_eq!(
+        http.get(t.url("/v1/model"))
+            .bearer_auth("wrong")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        401
+    );
+    assert_eq!(
+        http.get(t.url("/v1/model"))
+            .bearer_auth("tok-1")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    assert_eq!(
+        http.get(t.url("/healthz")).send().await.unwrap().status(),
+        200
+    );
+    assert_eq!(
+        http.get(t.url("/metrics")).send().await.unwrap().status(),
+        200
+    );
+    let channel = Channel::from_shared(format!("http://{}", t.server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "rth.v1.Policy".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        status.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    t.server.shutdown().await;
+}
