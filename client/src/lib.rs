@@ -1,1 +1,183 @@
-//! Thin rth clients. Placeholder until the server issue lands.
+//! `rth-client`: a typed wrapper over the rth gRPC API, streaming included.
+//!
+//! ```no_run
+//! # async fn demo() -> anyhow::Result<()> {
+//! let mut client = rth_client::Client::connect("http://127.0.0.1:50051", None).await?;
+//! let frame = std::fs::read("frame.png")?;
+//! let step = client.step(rth_client::StepArgs::new("robot-1", "pick the red cube", frame)).await?;
+//! println!("{:?} after {}", step.action, step.motion_used);
+//! # Ok(()) }
+//! ```
+
+use std::time::Duration;
+
+use rth_proto::v1 as pb;
+use rth_proto::v1::policy_client::PolicyClient;
+use tonic::metadata::MetadataValue;
+use tonic::transport::Channel;
+use tonic::{Request, Status, Streaming};
+
+pub use rth_proto::v1::{QueryingMode, StepResponse};
+
+/// What one step sends.
+#[derive(Debug, Clone)]
+pub struct StepArgs {
+    pub session_id: String,
+    pub episode_id: String,
+    pub task: String,
+    /// JPEG or PNG bytes.
+    pub frame: Vec<u8>,
+    pub mode: QueryingMode,
+    pub period: u32,
+    pub deadline: Option<Duration>,
+}
+
+impl StepArgs {
+    pub fn new(session_id: &str, task: &str, frame: Vec<u8>) -> Self {
+        Self {
+            session_id: session_id.into(),
+            episode_id: String::new(),
+            task: task.into(),
+            frame,
+            mode: QueryingMode::Async,
+            period: 0,
+            deadline: None,
+        }
+    }
+
+    fn request(self) -> pb::StepRequest {
+        pb::StepRequest {
+            session_id: self.session_id,
+            episode_id: self.episode_id,
+            task: self.task,
+            frame: Some(pb::Frame {
+                image: Some(pb::frame::Image::Encoded(self.frame)),
+            }),
+            mode: self.mode as i32,
+            period: self.period,
+            client_time_unix_us: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_micros() as u64),
+            resume: None,
+        }
+    }
+}
+
+/// A connected client; cheap to clone.
+#[derive(Clone)]
+pub struct Client {
+    inner: PolicyClient<Channel>,
+    token: Option<MetadataValue<tonic::metadata::Ascii>>,
+}
+
+impl Client {
+    /// Connects to `endpoint` (e.g. `http://127.0.0.1:50051`), with an optional bearer token.
+    pub async fn connect(endpoint: &str, token: Option<&str>) -> anyhow::Result<Self> {
+        let inner = PolicyClient::connect(endpoint.to_string()).await?;
+        let token = token
+            .map(|t| format!("Bearer {t}").parse())
+            .transpose()
+            .map_err(|_| anyhow::anyhow!("the token is not valid header text"))?;
+        Ok(Self { inner, token })
+    }
+
+    fn request<T>(&self, message: T) -> Request<T> {
+        let mut r = Request::new(message);
+        if let Some(t) = &self.token {
+            r.metadata_mut().insert("authorization", t.clone());
+        }
+        r
+    }
+
+    pub async fn step(&mut self, args: StepArgs) -> Result<StepResponse, Status> {
+        let deadline = args.deadline;
+        let mut r = self.request(args.request());
+        if let Some(d) = deadline {
+            r.set_timeout(d);
+        }
+        Ok(self.inner.step(r).await?.into_inner())
+    }
+
+    /// Streams steps: responses come back one per request, in order.
+    pub async fn stream_steps(
+        &mut self,
+        steps: impl tokio_stream::Stream<Item = StepArgs> + Send + 'static,
+    ) -> Result<Streaming<StepResponse>, Status> {
+        use tokio_stream::StreamExt;
+        let r = self.request(steps.map(StepArgs::request));
+        Ok(self.inner.stream_steps(r).await?.into_inner())
+    }
+
+    pub async fn set_correction(
+        &mut self,
+        session_id: &str,
+        motion: &str,
+        expire_after_steps: u32,
+        expire_after_seconds: f64,
+    ) -> Result<pb::CorrectionState, Status> {
+        let r = self.request(pb::SetCorrectionRequest {
+            session_id: session_id.into(),
+            motion: motion.into(),
+            expire_after_steps,
+            expire_after_seconds,
+            free_text: false,
+        });
+        Ok(self.inner.set_correction(r).await?.into_inner())
+    }
+
+    pub async fn clear_correction(
+        &mut self,
+        session_id: &str,
+    ) -> Result<pb::CorrectionState, Status> {
+        let r = self.request(pb::ClearCorrectionRequest {
+            session_id: session_id.into(),
+        });
+        Ok(self.inner.clear_correction(r).await?.into_inner())
+    }
+
+    pub async fn session(&mut self, session_id: &str) -> Result<pb::SessionInfo, Status> {
+        let r = self.request(pb::GetSessionRequest {
+            session_id: session_id.into(),
+        });
+        Ok(self.inner.get_session(r).await?.into_inner())
+    }
+
+    pub async fn watch(&mut self, session_id: &str) -> Result<Streaming<pb::SessionEvent>, Status> {
+        let r = self.request(pb::WatchSessionRequest {
+            session_id: session_id.into(),
+        });
+        Ok(self.inner.watch_session(r).await?.into_inner())
+    }
+
+    pub async fn query_motions(
+        &mut self,
+        frame: Vec<u8>,
+        task: &str,
+        top_k: u32,
+    ) -> Result<Vec<pb::RankedMotion>, Status> {
+        let r = self.request(pb::QueryMotionsRequest {
+            frame: Some(pb::Frame {
+                image: Some(pb::frame::Image::Encoded(frame)),
+            }),
+            task: task.into(),
+            top_k,
+            beam_width: 0,
+        });
+        Ok(self.inner.query_motions(r).await?.into_inner().motions)
+    }
+
+    pub async fn label(&mut self, actions: Vec<Vec<f32>>) -> Result<Vec<String>, Status> {
+        let r = self.request(pb::LabelRequest {
+            actions: actions
+                .into_iter()
+                .map(|values| pb::ActionVector { values })
+                .collect(),
+        });
+        Ok(self.inner.label(r).await?.into_inner().motions)
+    }
+
+    pub async fn model(&mut self) -> Result<pb::ModelInfo, Status> {
+        let r = self.request(pb::GetModelRequest {});
+        Ok(self.inner.get_model(r).await?.into_inner())
+    }
+}
