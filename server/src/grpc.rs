@@ -14,7 +14,7 @@ use tracing::Instrument;
 
 use crate::app::{AppState, CorrectionRequest, ModelView, SessionView};
 use crate::error::ServeError;
-use crate::sessions::{CorrectionView, SessionEvent};
+use crate::sessions::{CorrectionView, NamedValue, SessionEvent};
 use crate::step::{check_deadline, run_step, StepOutcome};
 use crate::validation::{validate_step, FrameInput, Mode, RawStep, ResumeState};
 
@@ -91,12 +91,12 @@ fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
     })
 }
 
-fn action_values(action: &[(String, f32)]) -> Vec<pb::ActionValue> {
+fn action_values(action: &[NamedValue]) -> Vec<pb::ActionValue> {
     action
         .iter()
-        .map(|(name, value)| pb::ActionValue {
-            name: name.clone(),
-            value: *value,
+        .map(|a| pb::ActionValue {
+            name: a.name.clone(),
+            value: a.value,
         })
         .collect()
 }

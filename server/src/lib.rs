@@ -44,6 +44,8 @@ pub struct RunningServer {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
     pub app: Arc<AppState>,
+    /// Set once gRPC health reports SERVING.
+    serving: Arc<std::sync::atomic::AtomicBool>,
     shutdown: watch::Sender<bool>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
@@ -63,10 +65,10 @@ impl RunningServer {
         }
     }
 
-    /// Waits until the model has warmed up.
+    /// Waits until the model has warmed up and health reports SERVING.
     pub async fn wait_ready(&self, timeout: Duration) -> anyhow::Result<()> {
         let until = Instant::now() + timeout;
-        while !self.app.engine.is_ready() {
+        while !self.serving.load(std::sync::atomic::Ordering::SeqCst) {
             anyhow::ensure!(
                 Instant::now() < until,
                 "the model did not warm up in {timeout:?}"
@@ -124,9 +126,15 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let http_addr = http_listener.local_addr()?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
+    // Both reflection versions: grpcurl 1.8 speaks v1alpha, newer tools v1.
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(rth_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
+    let reflection_alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(rth_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
     let grpc_auth = auth.clone();
     let policy_service = tonic::service::interceptor::InterceptedService::new(
         PolicyServer::new(grpc::GrpcService { app: app.clone() })
@@ -148,9 +156,11 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         let served = tonic::transport::Server::builder()
             .add_service(health_service)
             .add_service(reflection)
+            .add_service(reflection_alpha)
             .add_service(policy_service)
             .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+                // Small control-loop messages must not wait for Nagle's algorithm.
+                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
                 async move {
                     let _ = grpc_stop.wait_for(|s| *s).await;
                 },
@@ -163,7 +173,11 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let router = http::router(app.clone(), metrics);
     let mut http_stop = stop.clone();
     let http_task = tokio::spawn(async move {
-        let served = axum::serve(http_listener, router)
+        use axum::serve::ListenerExt;
+        let listener = http_listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        let served = axum::serve(listener, router)
             .with_graceful_shutdown(async move {
                 let _ = http_stop.wait_for(|s| *s).await;
             })
@@ -173,6 +187,11 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         }
     });
     // Health turns SERVING once the model has warmed up.
+    health
+        .set_not_serving::<PolicyServer<grpc::GrpcService>>()
+        .await;
+    let serving = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let serving_flag = serving.clone();
     let ready_app = app.clone();
     let health_task = tokio::spawn(async move {
         let became_ready = async {
@@ -181,7 +200,10 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             }
         };
         tokio::select! {
-            _ = became_ready => health.set_serving::<PolicyServer<grpc::GrpcService>>().await,
+            _ = became_ready => {
+                health.set_serving::<PolicyServer<grpc::GrpcService>>().await;
+                serving_flag.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
             _ = ready_app.stopped() => {}
         }
     });
@@ -207,6 +229,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         grpc_addr,
         http_addr,
         app,
+        serving,
         shutdown,
         tasks: vec![grpc_task, http_task, health_task, sweep_task],
     })

@@ -56,6 +56,13 @@ impl SessionState {
     }
 }
 
+/// One named action value, in the action space's order.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct NamedValue {
+    pub name: String,
+    pub value: f32,
+}
+
 /// One step as watchers see it.
 #[derive(Debug, Clone, Serialize)]
 pub struct SessionEvent {
@@ -65,7 +72,7 @@ pub struct SessionEvent {
     pub task: String,
     pub predicted_motion: String,
     pub motion_used: String,
-    pub action: Vec<(String, f32)>,
+    pub action: Vec<NamedValue>,
     pub correction_active: bool,
     pub correction: String,
     pub server_time_unix_us: u64,

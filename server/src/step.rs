@@ -14,7 +14,7 @@ use crate::app::AppState;
 use crate::engine::{FrameJob, QuerySpec};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::sessions::SessionEvent;
+use crate::sessions::{NamedValue, SessionEvent};
 use crate::validation::{Mode, ResumeState, ValidStep};
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -32,7 +32,7 @@ pub struct StepOutcome {
     pub session_id: String,
     pub episode_id: String,
     pub step_index: u64,
-    pub action: Vec<(String, f32)>,
+    pub action: Vec<NamedValue>,
     pub action_tokens: Vec<u32>,
     pub motion_used: String,
     pub predicted_motion: String,
@@ -231,7 +231,14 @@ pub async fn run_step(
         .action_values(&action_tokens)
         .map_err(|e| ServeError::Internal(e.to_string()))?;
     let names = app.policy.actions.space().names();
-    let action: Vec<(String, f32)> = names.iter().map(|n| n.to_string()).zip(values).collect();
+    let action: Vec<NamedValue> = names
+        .iter()
+        .zip(values)
+        .map(|(n, value)| NamedValue {
+            name: n.to_string(),
+            value,
+        })
+        .collect();
     let correction_active = correction.is_some() && step.mode != Mode::Flat;
 
     if correction_active {
