@@ -196,12 +196,14 @@ impl GrpcService {
         req: pb::StepRequest,
         deadline: Duration,
     ) -> Result<pb::StepResponse, ServeError> {
-        let span = tracing::info_span!("step", session = %req.session_id);
+        let span =
+            tracing::info_span!("step", session = %req.session_id, step = tracing::field::Empty);
         async move {
             check_deadline(deadline)?;
             let valid = validate_step(&app.policy, raw_step(req)?).await?;
             let outcome = run_step(app, valid, deadline).await?;
-            tracing::debug!(step = outcome.step_index, "step done");
+            tracing::Span::current().record("step", outcome.step_index);
+            tracing::debug!(motion = %outcome.motion_used, "step done");
             Ok(step_response(outcome))
         }
         .instrument(span)

@@ -333,14 +333,15 @@ async fn step(
     Path(id): Path<String>,
     request: Request,
 ) -> Result<Response, ServeError> {
-    let span = tracing::info_span!("step", session = %id);
+    let span = tracing::info_span!("step", session = %id, step = tracing::field::Empty);
     async move {
         let deadline = deadline(request.headers(), s.app.default_deadline)?;
         check_deadline(deadline)?;
         let raw = step_from_request(id, request).await?;
         let valid = validate_step(&s.app.policy, raw).await?;
         let outcome = run_step(&s.app, valid, deadline).await?;
-        tracing::debug!(step = outcome.step_index, "step done");
+        tracing::Span::current().record("step", outcome.step_index);
+        tracing::debug!(motion = %outcome.motion_used, "step done");
         Ok(Json(outcome).into_response())
     }
     .instrument(span)
