@@ -94,6 +94,7 @@ impl AppState {
             loop {
                 tokio::select! {
                     _ = &mut stop => break,
+                    _ = tx.closed() => break,
                     item = stream.next() => {
                         let Some(item) = item else { break };
                         if tx.send(item).await.is_err() {
