@@ -11,6 +11,7 @@
 //!   `tokenizer.json`), loading with named errors, and `init` of untrained ones.
 //! - [`policy`]: a loaded checkpoint with the querying modes (flat, sync, async).
 //! - [`image_input`]: JPEG/PNG/raw frames to normalized tensors.
+//! - [`corrections`]: the format of the server's correction recording, and its reader.
 
 pub mod action;
 pub mod checkpoint;
