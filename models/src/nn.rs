@@ -230,6 +230,19 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn fused_and_differentiable_kernels_agree() {
         let dev = Device::Cpu;
@@ -243,25 +256,11 @@ mod tests {
         let _ = vb;
         let a = ln.forward(&x, Kernels::Fused).unwrap();
         let b = ln.forward(&x, Kernels::Differentiable).unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&a, &b);
         assert!(diff < 1e-4, "layer norm differs by {diff}");
         let a = softmax_last_dim(&x, Kernels::Fused).unwrap();
         let b = softmax_last_dim(&x, Kernels::Differentiable).unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&a, &b);
         assert!(diff < 1e-6, "softmax differs by {diff}");
     }
 
@@ -276,14 +275,7 @@ mod tests {
         let a = attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
         let b = single_query_attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
         assert_eq!(a.dims(), b.dims());
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&a, &b);
         assert!(diff < 1e-5, "{diff}");
     }
 

@@ -8,7 +8,9 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use rth_models::decoding::{decode_greedy, Finished, GreedyBatch, QueryKind};
-use rth_models::{load_policy_dir, ImageState, Policy, PrefillItem, StepInput, StepMode};
+use rth_models::{
+    load_policy_dir, ImageState, Policy, PrefillItem, PrefilledQuery, StepInput, StepMode,
+};
 
 fn policy() -> Policy {
     load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap()
@@ -76,7 +78,8 @@ fn jobs(policy: &Policy) -> Vec<Job> {
     ]
 }
 
-fn alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Finished<usize> {
+/// The job's frame encoded and its prompt prefilled, each in a batch of one.
+fn prefill_alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Arc<PrefilledQuery> {
     let image = policy
         .encode_pixels(&[pixels[job.frame].clone()])
         .unwrap()
@@ -89,10 +92,15 @@ fn alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Finished<usize> {
         }])
         .unwrap()
         .remove(0);
+    Arc::new(q)
+}
+
+fn alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Finished<usize> {
+    let q = prefill_alone(policy, pixels, job);
     decode_greedy(
         &policy.model,
         &policy.constraints,
-        vec![(job.kind, Arc::new(q))],
+        vec![(job.kind, q)],
         true,
     )
     .unwrap()
@@ -262,24 +270,16 @@ fn teacher_forcing_computes_what_incremental_decoding_computes() {
     let pixels = frames(&policy, 3);
     for job in jobs(&policy).iter().take(3) {
         let f = alone(&policy, &pixels, job);
-        let image = policy
-            .encode_pixels(&[pixels[job.frame].clone()])
-            .unwrap()
-            .remove(0);
-        let q = policy
-            .model
-            .prefill(&[PrefillItem {
-                image: &image,
-                prompt: &job.prompt,
-            }])
-            .unwrap()
-            .remove(0);
+        let q = prefill_alone(&policy, &pixels, job);
         let mut inputs = vec![policy.constraints.bos];
         inputs.extend(&f.tokens);
         inputs.truncate(f.step_logits.len());
         let t = inputs.len();
         let ids = Tensor::from_vec(inputs, (1, t), &Device::Cpu).unwrap();
-        let logits = policy.model.decode_teacher_forced(&[&q], &ids).unwrap();
+        let logits = policy
+            .model
+            .decode_teacher_forced(&[q.as_ref()], &ids)
+            .unwrap();
         let logits: Vec<Vec<f32>> = logits.squeeze(0).unwrap().to_vec2().unwrap();
         for (step, (a, b)) in logits.iter().zip(&f.step_logits).enumerate() {
             let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
