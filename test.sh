@@ -13,9 +13,29 @@ if ! cargo fmt --version >/dev/null 2>&1 || ! cargo clippy --version >/dev/null 
   rustup component add rustfmt clippy
 fi
 
+# Headless MuJoCo rendering needs EGL and Mesa (Debian packages).
+EGL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
+missing=""
+for p in $EGL_PACKAGES; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"
+done
+if [ -n "$missing" ]; then
+  echo "== apt-get install$missing"
+  if [ "$(id -u)" -eq 0 ]; then apt-get update -qq && apt-get install -y -qq $missing; else sudo apt-get update -qq && sudo apt-get install -y -qq $missing; fi
+fi
+# Python tests run in a virtual environment with the client package installed.
+if [ ! -x .venv/bin/python ]; then
+  echo "== python3 -m venv .venv"
+  python3 -m venv .venv
+fi
+echo "== pip install client/python[test]"
+.venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]"
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --workspace --all-targets -- -D warnings
 echo "== cargo test"
 cargo test --workspace
+echo "== pytest"
+MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests

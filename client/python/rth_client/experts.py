@@ -1,0 +1,120 @@
+"""Scripted experts: one waypoint controller per task, producing the same
+8-dimensional delta actions a policy would. `rth-sim-experts` measures their
+success rates over random initial states."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from .sim import ACTION_HIGH, TASKS, TabletopEnv
+
+OPEN, CLOSE = -1.0, 1.0
+# Hand heights: the finger pads' centers sit 0.04 m below the hand.
+GRASP_Z = 0.062
+PUSH_Z = 0.07
+KNOCK_Z = 0.11
+
+
+def _toward(env: TabletopEnv, target, grip: float, tol: float = 0.004, speed: float = 1.0):
+    """Actions that move the hand to `target` at `speed` times the speed limit, then stop."""
+    limit = speed * ACTION_HIGH[1:4]
+    while True:
+        delta = np.asarray(target) - env.hand_pos
+        if np.linalg.norm(delta) <= tol:
+            return
+        step = np.clip(delta, -limit, limit)
+        yield np.array([0, *step, 0, 0, 0, grip])
+
+
+def _hold(grip: float, n: int):
+    for _ in range(n):
+        yield np.array([0, 0, 0, 0, 0, 0, 0, grip])
+
+
+def _pick_and_carry(env: TabletopEnv, name: str, dest_xy=None, lift: float = 0.15):
+    p = env.object_pos(name)
+    yield from _toward(env, [p[0], p[1], 0.12], OPEN)
+    yield from _toward(env, [p[0], p[1], GRASP_Z], OPEN)
+    yield from _hold(CLOSE, 5)
+    yield from _toward(env, [p[0], p[1], lift], CLOSE)
+    if dest_xy is not None:
+        yield from _toward(env, [dest_xy[0], dest_xy[1], lift], CLOSE)
+        yield from _toward(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01], CLOSE)
+        yield from _hold(OPEN, 5)
+        yield from _toward(env, [dest_xy[0], dest_xy[1], 0.15], OPEN)
+    else:
+        yield from _hold(CLOSE, 3)
+
+
+def _push_left(env: TabletopEnv, target: float = 0.11):
+    """Closed-loop pushing: strokes from the cube's right side until it has
+    moved `target` to the left."""
+    start = env.start["red_cube"]
+    for _ in range(3):
+        p = env.object_pos("red_cube")
+        if p[1] - start[1] >= target:
+            return
+        yield from _toward(env, [p[0], p[1] - 0.06, 0.12], CLOSE)
+        yield from _toward(env, [p[0], p[1] - 0.06, PUSH_Z], CLOSE)
+        # Slowly, so the cube slides with the fingers instead of flying off.
+        yield from _toward(env, [p[0], start[1] + target + 0.025, PUSH_Z], CLOSE, speed=0.3)
+        yield from _toward(env, [p[0], start[1] + target + 0.025, 0.12], CLOSE)
+
+
+def _knock(env: TabletopEnv):
+    p = env.object_pos("blue_cylinder")
+    yield from _toward(env, [p[0] - 0.07, p[1], 0.15], CLOSE)
+    yield from _toward(env, [p[0] - 0.07, p[1], KNOCK_Z], CLOSE)
+    yield from _toward(env, [p[0] + 0.08, p[1], KNOCK_Z], CLOSE)
+    yield from _hold(CLOSE, 5)
+
+
+def expert_actions(env: TabletopEnv):
+    """The expert's actions for the env's current task, ending with terminate."""
+    kind = TASKS[env.task]
+    if kind == "pick":
+        yield from _pick_and_carry(env, "red_cube")
+    elif kind == "place":
+        yield from _pick_and_carry(env, "red_cube", dest_xy=[0.15, -0.15])
+    elif kind == "near":
+        b = env.object_pos("blue_cube")
+        g = env.object_pos("green_cube")
+        away = (g[:2] - b[:2]) / max(np.linalg.norm(g[:2] - b[:2]), 1e-6)
+        yield from _pick_and_carry(env, "green_cube", dest_xy=b[:2] + 0.06 * away)
+    elif kind == "push_left":
+        yield from _push_left(env)
+    elif kind == "knock":
+        yield from _knock(env)
+    yield np.array([1, 0, 0, 0, 0, 0, 0, 0])
+
+
+def run_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80):
+    """Runs one episode; returns (success, actions, frames)."""
+    frames = [env.reset(task, seed)]
+    actions = []
+    for a in expert_actions(env):
+        actions.append(a)
+        frames.append(env.step(a))
+        if a[0] >= 0.5 or len(actions) >= max_steps:
+            break
+    return env.success(), actions, frames
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Measure the scripted experts' success rates.")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    env = TabletopEnv()
+    print(f"| task | episodes | success |\n|---|---:|---:|")
+    for task in TASKS:
+        wins = sum(run_expert(env, task, args.seed + i)[0] for i in range(args.episodes))
+        print(f"| {task} | {args.episodes} | {100 * wins / args.episodes:.0f}% |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""The simulator's conventions and the scripted experts."""
+
+import numpy as np
+import pytest
+
+from rth_client.experts import run_expert
+from rth_client.sim import ACTION_NAMES, TASKS, TabletopEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = TabletopEnv(image_size=96)
+    yield e
+    e.close()
+
+
+def act(**values):
+    a = np.zeros(len(ACTION_NAMES))
+    for name, v in values.items():
+        a[ACTION_NAMES.index(name)] = v
+    return a
+
+
+def test_frames_are_rgb_at_the_model_size(env):
+    frame = env.reset("pick the red cube", seed=0)
+    assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5, "the frame shows a scene, not a blank image"
+
+
+def test_move_arm_left_moves_the_gripper_to_plus_y(env):
+    first = env.reset("pick the red cube", seed=1)
+    start = env.gripper_pos()
+    for _ in range(3):
+        frame = env.step(act(y=0.05))
+    moved = env.gripper_pos() - start
+    assert moved[1] > 0.12 and abs(moved[0]) < 0.01 and abs(moved[2]) < 0.01
+    assert np.abs(frame.astype(int) - first.astype(int)).sum() > 0, "the rendered gripper moved"
+
+
+def test_forward_up_and_close_follow_the_labeler_signs(env):
+    env.reset("pick the red cube", seed=2)
+    start = env.gripper_pos()
+    env.step(act(x=0.04, z=0.03))
+    moved = env.gripper_pos() - start
+    assert moved[0] > 0.03 and moved[2] > 0.02
+    left = env.model.joint("finger_left").qposadr[0]
+    env.step(act(gripper=-1))
+    opened = env.data.qpos[left]
+    env.step(act(gripper=1))
+    assert env.data.qpos[left] > opened + 0.01, "+gripper closes"
+
+
+def test_bad_actions_and_tasks_are_rejected(env):
+    env.reset("pick the red cube", seed=0)
+    with pytest.raises(ValueError, match="8 finite"):
+        env.step([0.0] * 7)
+    with pytest.raises(ValueError, match="8 finite"):
+        env.step([np.nan] * 8)
+    with pytest.raises(ValueError, match="unknown task"):
+        env.reset("dance", seed=0)
+
+
+def test_resets_are_reproducible_from_the_seed(env):
+    env.reset("pick the red cube", seed=5)
+    a = env.object_pos("green_cube")
+    env.reset("pick the red cube", seed=5)
+    assert np.allclose(a, env.object_pos("green_cube"))
+    env.reset("pick the red cube", seed=6)
+    assert not np.allclose(a, env.object_pos("green_cube"))
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_scripted_expert_succeeds_on_fixed_seeds(env, task):
+    for seed in (100, 101, 102):
+        ok, actions, frames = run_expert(env, task, seed)
+        assert ok, f"{task!r} failed on seed {seed}"
+        assert actions[-1][0] == 1, "episodes end with terminate"
+        assert len(frames) == len(actions) + 1
+
+
+def test_a_no_op_episode_does_not_succeed(env):
+    for task in TASKS:
+        env.reset(task, seed=3)
+        for _ in range(3):
+            env.step(act())
+        assert not env.success(), task
