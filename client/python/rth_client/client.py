@@ -1,0 +1,101 @@
+"""A typed Python client for the rth gRPC API."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from . import stubs
+
+pb, pb_grpc = stubs.load()
+
+MODES = {
+    "async": pb.QUERYING_MODE_ASYNC,
+    "sync": pb.QUERYING_MODE_SYNC,
+    "fixed_frequency": pb.QUERYING_MODE_FIXED_FREQUENCY,
+    "flat": pb.QUERYING_MODE_FLAT,
+}
+
+
+@dataclass
+class StepResult:
+    """One step's answer: the action as a float vector in the action space's order."""
+
+    step_index: int
+    action: np.ndarray
+    names: list[str]
+    action_tokens: list[int]
+    motion_used: str
+    predicted_motion: str
+    correction_active: bool
+    timings: dict = field(default_factory=dict)
+
+    def named(self) -> dict[str, float]:
+        return dict(zip(self.names, self.action.tolist()))
+
+
+def _frame(frame) -> "pb.Frame":
+    if isinstance(frame, (bytes, bytearray)):
+        return pb.Frame(encoded=bytes(frame))
+    arr = np.asarray(frame)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"frame must be JPEG/PNG bytes or an HxWx3 uint8 array, got {arr.dtype} {arr.shape}")
+    h, w, _ = arr.shape
+    return pb.Frame(raw=pb.RawImage(rgb8=np.ascontiguousarray(arr).tobytes(), width=w, height=h))
+
+
+class RthClient:
+    """`RthClient("127.0.0.1:50051").step(frame, "pick the red cube", session_id="r1")`."""
+
+    def __init__(self, target: str, token: str | None = None, timeout: float = 10.0):
+        self.channel = grpc.insecure_channel(target)
+        self.stub = pb_grpc.PolicyStub(self.channel)
+        self.metadata = [("authorization", f"Bearer {token}")] if token else []
+        self.timeout = timeout
+
+    def _call(self, method, request):
+        return method(request, timeout=self.timeout, metadata=self.metadata)
+
+    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0) -> StepResult:
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
+        r = self._call(
+            self.stub.Step,
+            pb.StepRequest(session_id=session_id, episode_id=episode_id, task=task, frame=_frame(frame), mode=MODES[mode], period=period),
+        )
+        t = r.timings
+        return StepResult(
+            step_index=r.step_index,
+            action=np.array([a.value for a in r.action], dtype=np.float64),
+            names=[a.name for a in r.action],
+            action_tokens=list(r.action_tokens),
+            motion_used=r.motion_used,
+            predicted_motion=r.predicted_motion,
+            correction_active=r.correction_active,
+            timings={"queue_wait_ms": t.queue_wait_ms, "model_ms": t.model_ms, "total_ms": t.total_ms, "model_rounds": t.model_rounds},
+        )
+
+    def model_info(self):
+        return self._call(self.stub.GetModel, pb.GetModelRequest())
+
+    def set_correction(self, session_id: str, motion: str, expire_after_steps: int = 0, expire_after_seconds: float = 0.0):
+        return self._call(
+            self.stub.SetCorrection,
+            pb.SetCorrectionRequest(session_id=session_id, motion=motion, expire_after_steps=expire_after_steps, expire_after_seconds=expire_after_seconds),
+        )
+
+    def clear_correction(self, session_id: str):
+        return self._call(self.stub.ClearCorrection, pb.ClearCorrectionRequest(session_id=session_id))
+
+    def label(self, actions) -> list[str]:
+        req = pb.LabelRequest(actions=[pb.ActionVector(values=list(map(float, a))) for a in actions])
+        return list(self._call(self.stub.Label, req).motions)
+
+    def watch(self, session_id: str):
+        """Iterator of session events (the first is a snapshot); cancel() the returned call to stop."""
+        return self.stub.WatchSession(pb.WatchSessionRequest(session_id=session_id), metadata=self.metadata)
+
+    def close(self):
+        self.channel.close()
