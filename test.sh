@@ -38,5 +38,5 @@ cargo clippy --workspace --all-targets -- -D warnings
 echo "== cargo test"
 cargo test --workspace
 echo "== pytest"
-cargo build -p rth-server  # the Python client tests start this binary
+cargo build --workspace --bins  # the Python client tests start target/debug/rth-server
 MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests
