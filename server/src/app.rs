@@ -11,7 +11,7 @@ use crate::auth::Auth;
 use crate::engine::Engine;
 use crate::error::ServeError;
 use crate::recorder::CorrectionRecorder;
-use crate::sessions::{correction_view, Correction, CorrectionView, SessionStore};
+use crate::sessions::{correction_view, Correction, CorrectionView, Session, SessionStore};
 use crate::validation::{check_id, check_task, frame_pixels, FrameInput};
 
 pub struct AppState {
@@ -150,22 +150,21 @@ impl AppState {
         Ok(view)
     }
 
-    pub fn clear_correction(&self, session_id: &str) -> Result<CorrectionView, ServeError> {
+    fn existing_session(&self, session_id: &str) -> Result<Arc<Session>, ServeError> {
         check_id("session_id", session_id, true)?;
-        let session = self
-            .sessions
+        self.sessions
             .get(session_id)
-            .ok_or_else(|| ServeError::NotFound(format!("no session {session_id:?}")))?;
+            .ok_or_else(|| ServeError::NotFound(format!("no session {session_id:?}")))
+    }
+
+    pub fn clear_correction(&self, session_id: &str) -> Result<CorrectionView, ServeError> {
+        let session = self.existing_session(session_id)?;
         session.state.lock().expect("not poisoned").correction = None;
         Ok(session.correction_view(Instant::now()))
     }
 
     pub fn session(&self, session_id: &str) -> Result<SessionView, ServeError> {
-        check_id("session_id", session_id, true)?;
-        let session = self
-            .sessions
-            .get(session_id)
-            .ok_or_else(|| ServeError::NotFound(format!("no session {session_id:?}")))?;
+        let session = self.existing_session(session_id)?;
         let correction = session.correction_view(Instant::now());
         let state = session.state.lock().expect("not poisoned");
         Ok(SessionView {
