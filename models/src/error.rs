@@ -18,6 +18,8 @@ pub enum ModelError {
     InvalidConfig(String),
     #[error("checkpoint {path}: missing file {file}")]
     MissingFile { path: PathBuf, file: &'static str },
+    #[error("dataset {path}: {reason}")]
+    Dataset { path: PathBuf, reason: String },
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error("tokenizer: {0}")]

@@ -12,11 +12,13 @@
 //! - [`policy`]: a loaded checkpoint with the querying modes (flat, sync, async).
 //! - [`image_input`]: JPEG/PNG/raw frames to normalized tensors.
 //! - [`corrections`]: the format of the server's correction recording, and its reader.
+//! - [`dataset`]: the reader of `rth-dataset/1` demonstration datasets (Parquet, PNG frames).
 
 pub mod action;
 pub mod checkpoint;
 pub mod config;
 pub mod corrections;
+pub mod dataset;
 pub mod decoding;
 pub mod error;
 pub mod image_input;
@@ -32,6 +34,7 @@ pub mod vocab;
 pub use action::{ActionDim, ActionSpace, ActionTokenizer, DimKind};
 pub use checkpoint::{init_checkpoint, load_policy, load_policy_dir, CheckpointFiles, InitOptions};
 pub use config::{ArchConfig, CheckpointConfig};
+pub use dataset::{Dataset, DatasetStep, DatasetSummary};
 pub use decoding::{Constraints, Finished, GreedyBatch, QueryKind};
 pub use error::{ModelError, Result};
 pub use image_input::Frame;

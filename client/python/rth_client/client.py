@@ -50,6 +50,7 @@ class RthClient:
     """`RthClient("127.0.0.1:50051").step(frame, "pick the red cube", session_id="r1")`."""
 
     def __init__(self, target: str, token: str | None = None, timeout: float = 10.0):
+        self.target = target
         self.channel = grpc.insecure_channel(target)
         self.stub = pb_grpc.PolicyStub(self.channel)
         self.metadata = [("authorization", f"Bearer {token}")] if token else []

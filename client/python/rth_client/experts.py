@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -91,16 +92,30 @@ def expert_actions(env: TabletopEnv):
     yield np.array([1, 0, 0, 0, 0, 0, 0, 0])
 
 
-def run_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80):
-    """Runs one episode; returns (success, actions, frames)."""
+@dataclass
+class ExpertEpisode:
+    """frames[t] and states[t] are what the robot saw before actions[t]; frames has one more."""
+
+    task: str
+    seed: int
+    success: bool
+    actions: list[np.ndarray]
+    frames: list[np.ndarray]
+    states: list[np.ndarray]
+
+
+def run_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80) -> ExpertEpisode:
+    """Runs one episode of the task's scripted expert."""
     frames = [env.reset(task, seed)]
+    states = []
     actions = []
     for a in expert_actions(env):
+        states.append(env.proprio())
         actions.append(a)
         frames.append(env.step(a))
         if a[0] >= 0.5 or len(actions) >= max_steps:
             break
-    return env.success(), actions, frames
+    return ExpertEpisode(task, seed, env.success(), actions, frames, states)
 
 
 def main(argv=None) -> int:
@@ -111,7 +126,7 @@ def main(argv=None) -> int:
     env = TabletopEnv()
     print(f"| task | episodes | success |\n|---|---:|---:|")
     for task in TASKS:
-        wins = sum(run_expert(env, task, args.seed + i)[0] for i in range(args.episodes))
+        wins = sum(run_expert(env, task, args.seed + i).success for i in range(args.episodes))
         print(f"| {task} | {args.episodes} | {100 * wins / args.episodes:.0f}% |", flush=True)
     return 0
 

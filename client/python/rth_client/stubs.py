@@ -10,6 +10,8 @@ import os
 import sys
 from pathlib import Path
 
+from .binaries import repo_root
+
 PROTO = Path("rth/v1/policy.proto")
 
 
@@ -17,7 +19,7 @@ def proto_root() -> Path:
     """The directory holding rth/v1/policy.proto: $RTH_PROTO_DIR, or the repository's proto/."""
     env = os.environ.get("RTH_PROTO_DIR")
     candidates = [Path(env)] if env else []
-    candidates.append(Path(__file__).resolve().parents[3] / "proto")
+    candidates.append(repo_root() / "proto")
     for c in candidates:
         if (c / PROTO).is_file():
             return c

@@ -1,55 +1,9 @@
 """The Python client against the real rth server on 127.0.0.1, driving the simulator."""
 
-import os
-import socket
-import subprocess
-import time
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from rth_client.sim import ACTION_NAMES, TabletopEnv
-
-REPO = Path(__file__).resolve().parents[3]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    binary = Path(os.environ.get("RTH_SERVER_BIN", REPO / "target" / "debug" / "rth-server"))
-    if not binary.is_file():
-        pytest.fail(f"{binary} is missing: build it with `cargo build -p rth-server` (test.sh does)")
-    grpc_port, http_port = free_port(), free_port()
-    corrections = tmp_path_factory.mktemp("rth") / "corrections.rthc"
-    proc = subprocess.Popen(
-        [str(binary), "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", f"127.0.0.1:{http_port}", "--corrections", str(corrections)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    from rth_client.client import RthClient
-
-    client = RthClient(f"127.0.0.1:{grpc_port}")
-    deadline = time.time() + 60
-    while True:
-        try:
-            client.model_info()
-            break
-        except Exception:
-            if time.time() > deadline or proc.poll() is not None:
-                proc.kill()
-                raise
-            time.sleep(0.2)
-    yield client
-    client.close()
-    proc.terminate()
-    proc.wait(timeout=10)
-
 
 def test_an_episode_runs_end_to_end_with_well_formed_actions(server):
     info = server.model_info()

@@ -72,10 +72,10 @@ def test_resets_are_reproducible_from_the_seed(env):
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_scripted_expert_succeeds_on_fixed_seeds(env, task):
     for seed in (100, 101, 102):
-        ok, actions, frames = run_expert(env, task, seed)
-        assert ok, f"{task!r} failed on seed {seed}"
-        assert actions[-1][0] == 1, "episodes end with terminate"
-        assert len(frames) == len(actions) + 1
+        ep = run_expert(env, task, seed)
+        assert ep.success, f"{task!r} failed on seed {seed}"
+        assert ep.actions[-1][0] == 1, "episodes end with terminate"
+        assert len(ep.frames) == len(ep.actions) + 1 == len(ep.states) + 1
 
 
 def test_a_no_op_episode_does_not_succeed(env):

@@ -8,8 +8,8 @@ use candle_core::{DType, Device};
 use clap::{Parser, Subcommand};
 use rth_models::threads::{default_threads, model_thread_pool};
 use rth_models::{
-    init_checkpoint, load_policy_dir, ActionSpace, Frame, InitOptions, LanguageMotion, StepInput,
-    StepMode,
+    init_checkpoint, load_policy_dir, ActionSpace, Dataset, Frame, InitOptions, LanguageMotion,
+    StepInput, StepMode,
 };
 use serde_json::json;
 
@@ -52,6 +52,13 @@ enum Command {
     Label {
         #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
         checkpoint: PathBuf,
+    },
+    /// Check an rth-dataset/1 directory (from `rth-collect`) and print its summary as JSON.
+    Dataset {
+        dir: PathBuf,
+        /// Also print the first N steps (motion, action, state, image size).
+        #[arg(long, default_value_t = 0)]
+        show: usize,
     },
     /// Parse a motion phrase into the dimensions and signs it names.
     Parse { phrase: String },
@@ -134,6 +141,32 @@ fn main() -> Result<()> {
                     .with_context(|| format!("line {}", n + 1))?;
                 println!("{}", json!({"motion": motion.to_string()}));
             }
+        }
+        Command::Dataset { dir, show } => {
+            let dataset = Dataset::open(&dir)?;
+            let summary = dataset.validate()?;
+            let mut steps = Vec::new();
+            for step in dataset.steps().take(show) {
+                let step = step?;
+                let image = step.decode_image()?;
+                steps.push(json!({
+                    "episode_index": step.episode_index,
+                    "frame_index": step.frame_index,
+                    "task": step.task,
+                    "motion": step.motion,
+                    "action": step.action,
+                    "state": step.state,
+                    "done": step.done,
+                    "image": [image.width(), image.height()],
+                }));
+            }
+            let out = json!({
+                "format": dataset.info.format,
+                "labeler": dataset.info.labeler,
+                "summary": summary,
+                "steps": steps,
+            });
+            println!("{}", serde_json::to_string_pretty(&out)?);
         }
         Command::Parse { phrase } => {
             let motion = LanguageMotion::parse(&phrase)?;

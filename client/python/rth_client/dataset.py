@@ -1,0 +1,278 @@
+"""Demonstration datasets: scripted-expert episodes recorded to the rth-dataset/1
+layout (Parquet with PNG frames), which rth-models reads in Rust.
+
+    <root>/meta/info.json       format, fps, image size, action and state names,
+                                tasks, counts, the chunk files, the labeler used
+    <root>/meta/episodes.jsonl  one line per episode: index, task, seed, length,
+                                success, chunk
+    <root>/data/chunk-NNN.parquet
+                                one row per step: episode_index (int64),
+                                frame_index (int64), task (string), image
+                                (binary, PNG RGB8), state (list<float32>),
+                                action (list<float32>), motion (string),
+                                done (bool, the episode's last step)
+
+Row t of an episode holds the frame and state the robot saw before action t.
+Motions come from the Rust labeler (`rth-models label`, or a server's Label
+call), never from Python. meta/info.json is written last: a directory without
+it is an interrupted collection.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from .binaries import find_binary
+from .experts import run_expert
+from .sim import ACTION_NAMES, CONTROL_HZ, TASKS, TabletopEnv
+
+FORMAT = "rth-dataset/1"
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "hand_yaw", "gripper"]
+
+
+def encode_png(frame: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(frame, mode="RGB").save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+# -- labelers ---------------------------------------------------------------
+class CliLabeler:
+    """The Rust labeler through a long-lived `rth-models label` process."""
+
+    def __init__(self, binary: Path | None = None, checkpoint: str | None = None):
+        binary = binary or find_binary("rth-models", "RTH_MODELS_BIN")
+        extra = ["--checkpoint", checkpoint] if checkpoint else []
+        info = json.loads(subprocess.run([str(binary), "info", *extra], check=True, capture_output=True, text=True).stdout)
+        self.action_names = [d["name"] for d in info["action_space"]["dims"]]
+        self.image_size = info["architecture"]["image_size"]
+        self.description = f"rth-models label (checkpoint {info['name']})"
+        self._proc = subprocess.Popen([str(binary), "label", *extra], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+
+    def label(self, actions) -> list[str]:
+        motions = []
+        for a in actions:
+            self._proc.stdin.write(json.dumps([float(v) for v in a]) + "\n")
+            self._proc.stdin.flush()
+            line = self._proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"rth-models label exited with {self._proc.wait()} on action {list(a)}")
+            motions.append(json.loads(line)["motion"])
+        return motions
+
+    def close(self):
+        self._proc.stdin.close()
+        self._proc.wait(timeout=10)
+
+
+class ServerLabeler:
+    """The Rust labeler through a running server's Label call."""
+
+    def __init__(self, target: str, token: str | None = None):
+        from .client import RthClient
+
+        self._client = RthClient(target, token=token)
+        info = self._client.model_info()
+        self.action_names = [d.name for d in info.action_space]
+        self.image_size = info.image_size
+        self.description = f"Label on the server at {target} (checkpoint {info.name})"
+
+    def label(self, actions) -> list[str]:
+        return self._client.label(actions)
+
+    def close(self):
+        self._client.close()
+
+
+# -- writing ----------------------------------------------------------------
+def _frames_table(episode_index: int, ep, motions: list[str]):
+    import pyarrow as pa
+
+    n = len(ep.actions)
+    return pa.table(
+        {
+            "episode_index": pa.array([episode_index] * n, pa.int64()),
+            "frame_index": pa.array(range(n), pa.int64()),
+            "task": pa.array([ep.task] * n, pa.string()),
+            "image": pa.array([encode_png(f) for f in ep.frames[:n]], pa.binary()),
+            "state": pa.array([s.astype(np.float32) for s in ep.states], pa.list_(pa.float32())),
+            "action": pa.array([a.astype(np.float32) for a in ep.actions], pa.list_(pa.float32())),
+            "motion": pa.array(motions, pa.string()),
+            "done": pa.array([i == n - 1 for i in range(n)], pa.bool_()),
+        }
+    )
+
+
+def _write_atomically(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def collect(
+    root: Path,
+    labeler,
+    tasks: list[str],
+    episodes_per_task: int,
+    seed: int = 0,
+    chunk_episodes: int = 50,
+    max_steps: int = 80,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Records `episodes_per_task` expert episodes of each task; returns meta/info.json's content."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from tqdm import tqdm
+
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"tasks: unknown {unknown}; known: {sorted(TASKS)}")
+    if episodes_per_task < 1 or chunk_episodes < 1:
+        raise ValueError("episodes_per_task and chunk_episodes must be at least 1")
+    if labeler.action_names != ACTION_NAMES:
+        raise ValueError(f"the labeler's action space {labeler.action_names} is not the simulator's {ACTION_NAMES}")
+    root = Path(root)
+    if root.exists() and any(root.iterdir()) and not overwrite:
+        raise FileExistsError(f"{root} is not empty; pass overwrite=True (--overwrite) to replace it")
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    (root / "data").mkdir(parents=True, exist_ok=True)
+    (root / "meta" / "info.json").unlink(missing_ok=True)
+
+    env = TabletopEnv(image_size=labeler.image_size)
+    jobs = [(task, seed + i) for task in tasks for i in range(episodes_per_task)]
+    episodes, chunks, pending = [], [], []
+    total_frames = wins = 0
+
+    def flush():
+        name = f"data/chunk-{len(chunks):03d}.parquet"
+        table = pa.concat_tables(pending)
+        _write_atomically(root / name, lambda p: pq.write_table(table, p, compression="snappy"))
+        chunks.append(name)
+        pending.clear()
+
+    bar = tqdm(total=len(jobs), desc="collecting", unit="ep", disable=not progress)
+    for index, (task, ep_seed) in enumerate(jobs):
+        ep = run_expert(env, task, ep_seed, max_steps=max_steps)
+        motions = labeler.label(ep.actions)
+        pending.append(_frames_table(index, ep, motions))
+        episodes.append({"episode_index": index, "task": task, "seed": ep_seed, "length": len(ep.actions), "success": bool(ep.success), "chunk": len(chunks)})
+        total_frames += len(ep.actions)
+        wins += ep.success
+        if len(pending) == chunk_episodes:
+            flush()
+        bar.set_postfix(success=f"{wins / (index + 1):.0%}", frames=total_frames, refresh=False)
+        bar.update(1)
+    bar.close()
+    if pending:
+        flush()
+    env.close()
+
+    info = {
+        "format": FORMAT,
+        "fps": CONTROL_HZ,
+        "image_size": labeler.image_size,
+        "image_encoding": "png",
+        "action_names": ACTION_NAMES,
+        "state_names": STATE_NAMES,
+        "tasks": tasks,
+        "total_episodes": len(episodes),
+        "total_frames": total_frames,
+        "chunks": chunks,
+        "source": "scripted experts (rth_client.experts)",
+        "labeler": labeler.description,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    lines = "".join(json.dumps(e) + "\n" for e in episodes)
+    _write_atomically(root / "meta" / "episodes.jsonl", lambda p: p.write_text(lines))
+    _write_atomically(root / "meta" / "info.json", lambda p: p.write_text(json.dumps(info, indent=2) + "\n"))
+    return info
+
+
+# -- reading ----------------------------------------------------------------
+@dataclass
+class Dataset:
+    root: Path
+    info: dict
+    episodes: list[dict]
+
+    def table(self):
+        """All steps as one pyarrow table (images still PNG bytes)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        return pa.concat_tables([pq.read_table(self.root / c) for c in self.info["chunks"]])
+
+    def frames(self):
+        """Each step as a dict with the image decoded to an HxWx3 uint8 array."""
+        for row in self.table().to_pylist():
+            row["image"] = decode_png(row["image"])
+            row["state"] = np.array(row["state"], dtype=np.float32)
+            row["action"] = np.array(row["action"], dtype=np.float32)
+            yield row
+
+
+def read(root: Path) -> Dataset:
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{info_path} is missing: not a dataset, or its collection was interrupted")
+    info = json.loads(info_path.read_text())
+    if info.get("format") != FORMAT:
+        raise ValueError(f"{info_path}: format is {info.get('format')!r}, expected {FORMAT!r}")
+    episodes = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines() if line]
+    return Dataset(root, info, episodes)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Record scripted-expert demonstrations as an rth-dataset/1 directory.")
+    ap.add_argument("--out", type=Path, required=True, help="dataset directory (must be empty unless --overwrite)")
+    ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    ap.add_argument("--task", action="append", dest="tasks", help="a task (repeatable); default: all five")
+    ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k")
+    ap.add_argument("--chunk-episodes", type=int, default=50, help="episodes per Parquet file")
+    ap.add_argument("--max-steps", type=int, default=80)
+    ap.add_argument("--server", help="label with this server's Label call (host:port) instead of `rth-models label`")
+    ap.add_argument("--checkpoint", help="checkpoint directory for `rth-models label` (default: the committed one)")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+    labeler = ServerLabeler(args.server) if args.server else CliLabeler(checkpoint=args.checkpoint)
+    try:
+        info = collect(
+            args.out,
+            labeler,
+            args.tasks or list(TASKS),
+            args.episodes,
+            seed=args.seed,
+            chunk_episodes=args.chunk_episodes,
+            max_steps=args.max_steps,
+            overwrite=args.overwrite,
+        )
+    finally:
+        labeler.close()
+    ds = read(args.out)
+    wins = sum(e["success"] for e in ds.episodes)
+    print(f"wrote {info['total_episodes']} episodes ({info['total_frames']} frames, {wins} successful) to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+//! Reading `rth-dataset/1` directories. The fixture was written by
+//! `rth-collect --episodes 1 --max-steps 3 --chunk-episodes 1` with two tasks;
+//! pytest also writes a fresh dataset and checks it with `rth-models dataset`.
+
+use std::path::{Path, PathBuf};
+
+use rth_models::{Dataset, LanguageMotion};
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dataset-tiny")
+}
+
+fn copy_fixture() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for sub in ["meta", "data"] {
+        std::fs::create_dir(dir.path().join(sub)).unwrap();
+        for entry in std::fs::read_dir(fixture().join(sub)).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), dir.path().join(sub).join(entry.file_name())).unwrap();
+        }
+    }
+    dir
+}
+
+fn open_and_validate_error(dir: &Path) -> String {
+    match Dataset::open(dir).and_then(|d| d.validate()) {
+        Ok(_) => panic!("{} validated but should not", dir.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn edit(path: &Path, from: &str, to: &str) {
+    let text = std::fs::read_to_string(path).unwrap();
+    assert!(text.contains(from), "{from:?} not in {}", path.display());
+    std::fs::write(path, text.replacen(from, to, 1)).unwrap();
+}
+
+#[test]
+fn the_fixture_reads_back_with_every_column() {
+    let dataset = Dataset::open(fixture()).unwrap();
+    assert_eq!(dataset.info.action_names.len(), 8);
+    assert_eq!(dataset.info.chunks.len(), 2);
+    let summary = dataset.validate().unwrap();
+    assert_eq!((summary.episodes, summary.frames), (2, 6));
+    assert_eq!(summary.tasks["pick the red cube"].frames, 3);
+    assert_eq!(summary.tasks["push the red cube left"].episodes, 1);
+
+    let steps: Vec<_> = dataset.steps().collect::<Result<_, _>>().unwrap();
+    assert_eq!(steps.len(), 6);
+    let first = &steps[0];
+    assert_eq!((first.episode_index, first.frame_index), (0, 0));
+    assert_eq!(
+        first.state,
+        vec![0.0, 0.0, 0.25, 0.0, -1.0],
+        "starts at home, open"
+    );
+    assert!(!first.done && steps[2].done && steps[5].done);
+    let img = first.decode_image().unwrap();
+    assert_eq!((img.width(), img.height()), (96, 96));
+    for step in &steps {
+        assert_eq!(step.action.len(), 8);
+        LanguageMotion::parse(&step.motion).unwrap();
+    }
+}
+
+#[test]
+fn motions_in_the_fixture_are_the_rust_labelers() {
+    let policy = rth_models::load_policy_dir(
+        Path::new(rth_models::DEFAULT_CHECKPOINT_DIR),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    for step in Dataset::open(fixture()).unwrap().steps() {
+        let step = step.unwrap();
+        assert_eq!(
+            policy.labeler.label(&step.action).unwrap().to_string(),
+            step.motion
+        );
+    }
+}
+
+#[test]
+fn an_interrupted_collection_is_named() {
+    let dir = copy_fixture();
+    std::fs::remove_file(dir.path().join("meta/info.json")).unwrap();
+    assert!(open_and_validate_error(dir.path()).contains("interrupted"));
+}
+
+#[test]
+fn metadata_that_disagrees_with_the_data_is_rejected() {
+    let dir = copy_fixture();
+    edit(
+        &dir.path().join("meta/episodes.jsonl"),
+        "\"length\": 3",
+        "\"length\": 4",
+    );
+    let err = open_and_validate_error(dir.path());
+    assert!(err.contains("length 4"), "{err}");
+
+    let dir = copy_fixture();
+    edit(
+        &dir.path().join("meta/info.json"),
+        "\"total_episodes\": 2",
+        "\"total_episodes\": 3",
+    );
+    assert!(open_and_validate_error(dir.path()).contains("total_episodes = 3"));
+
+    let dir = copy_fixture();
+    edit(
+        &dir.path().join("meta/info.json"),
+        "rth-dataset/1",
+        "rth-dataset/9",
+    );
+    assert!(open_and_validate_error(dir.path()).contains("format"));
+
+    let dir = copy_fixture();
+    edit(
+        &dir.path().join("meta/info.json"),
+        "data/chunk-001.parquet",
+        "../chunk-001.parquet",
+    );
+    assert!(open_and_validate_error(dir.path()).contains("outside the dataset"));
+}
+
+#[test]
+fn a_truncated_or_foreign_parquet_file_is_an_error_not_a_panic() {
+    let dir = copy_fixture();
+    let chunk = dir.path().join("data/chunk-001.parquet");
+    let bytes = std::fs::read(&chunk).unwrap();
+    std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(open_and_validate_error(dir.path()).contains("chunk-001.parquet"));
+
+    let dir = copy_fixture();
+    let action_space_mismatch = dir.path().join("meta/info.json");
+    edit(&action_space_mismatch, "\"hand_x\",", "");
+    let err = open_and_validate_error(dir.path());
+    assert!(
+        err.contains("column state: expected 4 finite values"),
+        "{err}"
+    );
+}
