@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import grpc
@@ -31,12 +32,41 @@ class StepResult:
     predicted_motion: str
     correction_active: bool
     timings: dict = field(default_factory=dict)
+    # Round trip seen by the client (request built to response decoded).
+    client_ms: float = 0.0
 
     def named(self) -> dict[str, float]:
         return dict(zip(self.names, self.action.tolist()))
 
 
-def _frame(frame) -> "pb.Frame":
+def step_result(r) -> StepResult:
+    """A StepResponse as a StepResult."""
+    t = r.timings
+    return StepResult(
+        step_index=r.step_index,
+        action=np.array([a.value for a in r.action], dtype=np.float64),
+        names=[a.name for a in r.action],
+        action_tokens=list(r.action_tokens),
+        motion_used=r.motion_used,
+        predicted_motion=r.predicted_motion,
+        correction_active=r.correction_active,
+        timings={
+            "queue_wait_ms": t.queue_wait_ms,
+            "model_ms": t.model_ms,
+            "total_ms": t.total_ms,
+            "model_rounds": t.model_rounds,
+            "batch_sizes": list(t.batch_sizes),
+        },
+    )
+
+
+def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0):
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
+    return pb.StepRequest(session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=MODES[mode], period=period)
+
+
+def encode_frame(frame) -> "pb.Frame":
     if isinstance(frame, (bytes, bytearray)):
         return pb.Frame(encoded=bytes(frame))
     arr = np.asarray(frame)
@@ -60,23 +90,11 @@ class RthClient:
         return method(request, timeout=self.timeout, metadata=self.metadata)
 
     def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0) -> StepResult:
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
-        r = self._call(
-            self.stub.Step,
-            pb.StepRequest(session_id=session_id, episode_id=episode_id, task=task, frame=_frame(frame), mode=MODES[mode], period=period),
-        )
-        t = r.timings
-        return StepResult(
-            step_index=r.step_index,
-            action=np.array([a.value for a in r.action], dtype=np.float64),
-            names=[a.name for a in r.action],
-            action_tokens=list(r.action_tokens),
-            motion_used=r.motion_used,
-            predicted_motion=r.predicted_motion,
-            correction_active=r.correction_active,
-            timings={"queue_wait_ms": t.queue_wait_ms, "model_ms": t.model_ms, "total_ms": t.total_ms, "model_rounds": t.model_rounds},
-        )
+        start = time.perf_counter()
+        r = self._call(self.stub.Step, step_request(frame, task, session_id, episode_id, mode, period))
+        result = step_result(r)
+        result.client_ms = (time.perf_counter() - start) * 1e3
+        return result
 
     def model_info(self):
         return self._call(self.stub.GetModel, pb.GetModelRequest())

@@ -1,5 +1,7 @@
 """The Python client against the real rth server on 127.0.0.1, driving the simulator."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -34,3 +36,58 @@ def test_corrections_and_labels(server):
     assert server.label([[0, 0.04, 0, 0, 0, 0, 0, 0.5]]) == ["move arm forward and close gripper"]
     with pytest.raises(ValueError, match="HxWx3"):
         server.step(np.zeros((4, 4)), "pick", session_id="py-op")
+
+
+def test_a_streaming_session_pipelines_steps_in_order(server):
+    from rth_client.session import StreamingSession
+
+    frames = [TabletopEnv().reset("pick the red cube", seed=s) for s in range(3)]
+    with StreamingSession(server, "py-stream", "pick the red cube", episode_id="s0") as session:
+        pending = [session.submit(f) for f in frames]  # none awaited yet
+        results = [p.result(10) for p in pending]
+    assert [r.step_index for r in results] == [0, 1, 2]
+    assert results[1].motion_used == results[0].predicted_motion
+    assert all(r.client_ms > 0 and r.timings["batch_sizes"] for r in results)
+
+
+def test_a_rejected_step_fails_its_future_and_closes_the_stream(server):
+    import grpc
+
+    from rth_client.session import StreamingSession
+
+    frame = TabletopEnv().reset("pick the red cube", seed=0)
+    session = StreamingSession(server, "py-stream-bad", "", episode_id="s0")
+    with pytest.raises(grpc.RpcError) as err:
+        session.submit(frame).result(10)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "task" in err.value.details()
+    with pytest.raises(RuntimeError, match="closed"):
+        session.submit(frame)
+    with pytest.raises(ValueError, match="HxWx3"):
+        StreamingSession(server, "py-stream-bad2", "pick").submit(np.zeros((2, 2)))
+    session.close()
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_run_episode_with_and_without_overlap(server, overlap):
+    from rth_client.run import run_episode
+
+    env = TabletopEnv()
+    report = run_episode(server, env, "push the red cube left", 3, "py-run", f"overlap-{overlap}", max_steps=5, overlap=overlap, honor_terminate=False)
+    env.close()
+    assert report.steps == 5 and not report.terminated
+    assert len(report.client_ms) == len(report.motions) == 5
+    assert report.success is False, "the untrained checkpoint does not push the cube"
+
+
+def test_the_run_command_reports_and_saves_a_gif(server, tmp_path, capsys):
+    from PIL import Image
+
+    from rth_client.run import main
+
+    gif, out = tmp_path / "ep{episode}.gif", tmp_path / "run.json"
+    assert main(["--server", server.target, "--episodes", "2", "--max-steps", "3", "--hz", "0", "--ignore-terminate", "--gif", str(gif), "--json", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "episode 1 seed 1: failure, 3 steps" in printed.out and "UNTRAINED" in printed.err
+    assert Image.open(tmp_path / "ep0.gif").n_frames == 3
+    reports = json.loads(out.read_text())
+    assert [r["steps"] for r in reports] == [3, 3]

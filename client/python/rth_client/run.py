@@ -1,0 +1,174 @@
+"""`rth-run`: simulator episodes against a running rth server.
+
+Each episode is one streaming session. With `--overlap` (the default) the frame
+seen when an action starts executing is sent at once, so the server computes
+the next action while the robot executes this one: the control loop runs at
+max(latency, 1/hz) per step instead of latency + 1/hz, and each action is
+computed from a frame one control period old. `--no-overlap` waits for each
+action before sending the next frame (lockstep).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .client import MODES, RthClient
+from .session import StreamingSession
+from .sim import TASKS, TabletopEnv
+
+
+@dataclass
+class EpisodeReport:
+    task: str
+    seed: int
+    success: bool
+    steps: int
+    terminated: bool
+    wall_s: float
+    client_ms: list[float] = field(default_factory=list)
+    queue_wait_ms: list[float] = field(default_factory=list)
+    batch_sizes: list[int] = field(default_factory=list)
+    motions: list[str] = field(default_factory=list)
+
+    @property
+    def control_hz(self) -> float:
+        return self.steps / self.wall_s if self.wall_s > 0 else 0.0
+
+    def summary(self) -> str:
+        lat = np.percentile(self.client_ms, [50, 95]) if self.client_ms else [float("nan")] * 2
+        queue = float(np.mean(self.queue_wait_ms)) if self.queue_wait_ms else float("nan")
+        return (
+            f"seed {self.seed}: {'success' if self.success else 'failure'}, {self.steps} steps"
+            f"{' (terminated)' if self.terminated else ''}, latency p50 {lat[0]:.1f} ms p95 {lat[1]:.1f} ms,"
+            f" queue {queue:.1f} ms, {self.control_hz:.1f} steps/s"
+        )
+
+
+def run_episode(
+    client: RthClient,
+    env: TabletopEnv,
+    task: str,
+    seed: int,
+    session_id: str,
+    episode_id: str,
+    mode: str = "async",
+    max_steps: int = 60,
+    hz: float = 0.0,
+    overlap: bool = True,
+    honor_terminate: bool = True,
+    on_step=None,
+) -> EpisodeReport:
+    """One episode; `hz` > 0 makes each action take 1/hz s of wall clock, as on a robot.
+    `on_step(frame, result)` sees each frame with the step whose action is applied to it."""
+    frame = env.reset(task, seed)
+    report = EpisodeReport(task, seed, False, 0, False, 0.0)
+    start = time.perf_counter()
+    with StreamingSession(client, session_id, task, episode_id=episode_id, mode=mode) as session:
+        pending = session.submit(frame)
+        for _ in range(max_steps):
+            result = pending.result(client.timeout)
+            report.client_ms.append(result.client_ms)
+            report.queue_wait_ms.append(result.timings["queue_wait_ms"])
+            report.batch_sizes.extend(result.timings["batch_sizes"])
+            report.motions.append(result.motion_used)
+            report.steps += 1
+            if on_step is not None:
+                on_step(frame, result)
+            if overlap:
+                pending = session.submit(frame)
+            executing = time.perf_counter()
+            frame = env.step(result.action)
+            if hz > 0:
+                time.sleep(max(0.0, executing + 1 / hz - time.perf_counter()))
+            if honor_terminate and result.action[0] >= 0.5:
+                report.terminated = True
+                break
+            if not overlap:
+                pending = session.submit(frame)
+    report.wall_s = time.perf_counter() - start
+    report.success = bool(env.success())
+    return report
+
+
+class GifRecorder:
+    """Front-camera frames, upscaled, with the motion in use written on them."""
+
+    def __init__(self, size: int = 256):
+        self.size = size
+        self.frames = []
+
+    def __call__(self, frame, result):
+        from PIL import Image, ImageDraw
+
+        img = Image.fromarray(frame).resize((self.size, self.size), Image.NEAREST)
+        draw = ImageDraw.Draw(img)
+        draw.rectangle([0, self.size - 28, self.size, self.size], fill=(0, 0, 0))
+        draw.text((4, self.size - 26), f"{result.step_index}: {result.motion_used}", fill=(255, 255, 255))
+        draw.text((4, self.size - 13), "correction" if result.correction_active else "", fill=(255, 200, 0))
+        self.frames.append(img)
+
+    def save(self, path, hz: float):
+        if not self.frames:
+            raise ValueError("no frames to save")
+        self.frames[0].save(path, save_all=True, append_images=self.frames[1:], duration=int(1000 / (hz or 10)), loop=0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Run simulator episodes against a running rth server.")
+    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
+    ap.add_argument("--token", help="bearer token, if the server requires one")
+    ap.add_argument("--task", default="pick the red cube", choices=sorted(TASKS))
+    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
+    ap.add_argument("--mode", default="async", choices=sorted(MODES))
+    ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--hz", type=float, default=10.0, help="control rate each action takes in wall clock; 0 = as fast as possible")
+    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
+    ap.add_argument("--ignore-terminate", action="store_true", help="run --max-steps steps even when the policy says terminate")
+    ap.add_argument("--session-id", default="rth-run")
+    ap.add_argument("--gif", help="save a GIF per episode: PATH with {episode} in it, e.g. out/ep{episode}.gif")
+    ap.add_argument("--json", help="write the per-episode reports here")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.max_steps < 1:
+        ap.error("--episodes and --max-steps must be at least 1")
+    if args.gif and "{episode}" not in args.gif and args.episodes > 1:
+        ap.error("--gif needs {episode} in the path when --episodes > 1")
+
+    client = RthClient(args.server, token=args.token)
+    info = client.model_info()
+    if not info.trained:
+        print(f"note: checkpoint {info.name} is UNTRAINED; its actions are meaningless and episodes will fail", file=sys.stderr)
+    env = TabletopEnv(image_size=info.image_size)
+    reports = []
+    for k in range(args.episodes):
+        gif = GifRecorder() if args.gif else None
+        r = run_episode(
+            client, env, args.task, args.seed + k, args.session_id, f"{args.session_id}-{int(time.time())}-{k}",
+            mode=args.mode, max_steps=args.max_steps, hz=args.hz, overlap=args.overlap,
+            honor_terminate=not args.ignore_terminate, on_step=gif,
+        )
+        print(f"episode {k} {r.summary()}", flush=True)
+        if gif:
+            path = args.gif.format(episode=k)
+            gif.save(path, args.hz)
+            print(f"  saved {path}")
+        reports.append(r)
+    env.close()
+    client.close()
+    wins = sum(r.success for r in reports)
+    all_ms = [m for r in reports for m in r.client_ms]
+    print(f"{args.task!r}: {wins}/{len(reports)} succeeded; latency p50 {np.percentile(all_ms, 50):.1f} ms, p95 {np.percentile(all_ms, 95):.1f} ms over {len(all_ms)} steps")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([asdict(r) for r in reports], f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
