@@ -28,8 +28,8 @@ if [ ! -x .venv/bin/python ]; then
   echo "== python3 -m venv .venv"
   python3 -m venv .venv
 fi
-echo "== pip install client/python[test]"
-.venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]"
+echo "== pip install client/python[test] loadtest[test]"
+.venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]"
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
@@ -38,5 +38,5 @@ cargo clippy --workspace --all-targets -- -D warnings
 echo "== cargo test"
 cargo test --workspace
 echo "== pytest"
-cargo build --workspace --bins  # the Python client tests start target/debug/rth-server
-MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests
+cargo build --workspace --bins  # the Python tests start target/debug/rth-server and run rth-models
+MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests

@@ -63,9 +63,11 @@ def run_episode(
     overlap: bool = True,
     honor_terminate: bool = True,
     on_step=None,
+    deadline: float | None = None,
 ) -> EpisodeReport:
     """One episode; `hz` > 0 makes each action take 1/hz s of wall clock, as on a robot.
-    `on_step(frame, result)` sees each frame with the step whose action is applied to it."""
+    `on_step(frame, result)` sees each frame with the step whose action is applied to it.
+    The episode also ends at `deadline` (a time.perf_counter() value)."""
     frame = env.reset(task, seed)
     report = EpisodeReport(task, seed, False, 0, False, 0.0)
     start = time.perf_counter()
@@ -88,6 +90,8 @@ def run_episode(
                 time.sleep(max(0.0, executing + 1 / hz - time.perf_counter()))
             if honor_terminate and result.action[0] >= 0.5:
                 report.terminated = True
+                break
+            if deadline is not None and time.perf_counter() >= deadline:
                 break
             if not overlap:
                 pending = session.submit(frame)

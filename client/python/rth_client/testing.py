@@ -1,0 +1,62 @@
+"""Start the real rth-server binary on 127.0.0.1 for tests and local tools."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from .binaries import repo_root
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def server_binary() -> Path:
+    """$RTH_SERVER_BIN, else the repository's debug build (what test.sh builds)."""
+    binary = Path(os.environ.get("RTH_SERVER_BIN", repo_root() / "target" / "debug" / "rth-server"))
+    if not binary.is_file():
+        raise FileNotFoundError(f"{binary} is missing: build it with `cargo build --workspace --bins` (test.sh does)")
+    return binary
+
+
+@contextmanager
+def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeout: float = 60.0):
+    """Yields an RthClient connected to a fresh server; `client.http_url` is its HTTP address.
+    The server's log goes to workdir/server.log; corrections to workdir/corrections.rthc."""
+    from .client import RthClient
+
+    grpc_port, http_port = free_port(), free_port()
+    log = open(Path(workdir) / "server.log", "wb")
+    args = [str(server_binary()), "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", f"127.0.0.1:{http_port}"]
+    args += ["--corrections", str(Path(workdir) / "corrections.rthc"), *extra_args]
+    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+    client = RthClient(f"127.0.0.1:{grpc_port}")
+    client.http_url = f"http://127.0.0.1:{http_port}"
+    try:
+        deadline = time.time() + ready_timeout
+        while True:
+            try:
+                client.model_info()
+                break
+            except Exception:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"rth-server exited with {proc.returncode}; see {workdir}/server.log")
+                if time.time() > deadline:
+                    raise
+                time.sleep(0.2)
+        yield client
+    finally:
+        client.close()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()

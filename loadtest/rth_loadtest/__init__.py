@@ -1,0 +1,1 @@
+"""MuJoCo-driven load test for rth."""

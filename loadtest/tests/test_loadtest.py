@@ -1,0 +1,44 @@
+"""The load test against the real server on 127.0.0.1, in a tiny configuration."""
+
+import json
+
+import pytest
+
+from rth_client.testing import free_port
+from rth_loadtest.main import RobotConfig, is_loopback, main, parse_robots, run_fleet, summarize
+
+
+def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
+    out = tmp_path / "report"
+    code = main(["--server", server.target, "--robots", "1,2", "--duration", "2", "--max-steps", "5", "--hz", "20", "--out", str(out)])
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["checkpoint"] == {"name": "rth-tiny-untrained", "trained": False}
+    by_k = {r["robots"]: r for r in report["results"]}
+    assert set(by_k) == {1, 2}
+    for k, r in by_k.items():
+        assert r["steps"] > 0 and r["errors"] == {} and r["episodes"] >= k
+        assert 0 < r["client_latency_ms"]["p50"] <= r["client_latency_ms"]["p95"] <= r["client_latency_ms"]["p99"]
+        assert r["batch_size"]["max"] >= 2, "an async step runs two queries in one batch"
+        assert sum(r["batch_size"]["histogram"].values()) == r["steps"]
+        assert len(report["steps"][str(k)]["rows"]) == r["steps"]
+    assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| 2 |" in (out / "report.md").read_text()
+    assert "UNTRAINED" in capsys.readouterr().out
+
+
+def test_an_unreachable_server_is_counted_as_errors_not_a_hang():
+    cfg = RobotConfig(0, f"127.0.0.1:{free_port()}", ["pick the red cube"], 1.0, 0, 3, 0.0, "async", True, False, 0, 1.0)
+    summary = summarize(run_fleet(2, cfg))
+    assert summary["steps"] == 0
+    assert summary["errors"] == {"UNAVAILABLE": 2}
+
+
+def test_arguments_are_validated():
+    assert is_loopback("127.0.0.1:50051") and is_loopback("localhost:1") and is_loopback("[::1]:5")
+    assert not is_loopback("10.0.0.2:50051") and not is_loopback("example.com:50051")
+    assert parse_robots("1,4,16") == [1, 4, 16]
+    with pytest.raises(Exception, match="--robots"):
+        parse_robots("0")
+    with pytest.raises(SystemExit):
+        main(["--server", "10.1.2.3:50051"])
