@@ -122,17 +122,14 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
 
 
 def test_an_unanswered_reask_returns_control_to_the_policy(server, frame):
+    # Only waits here: keeping a correction in time is tested with a fake clock below.
     server.step(frame, TASK, session_id="py-reask", episode_id="r0")
     term = console(server, "py-reask", reask=1.0)
     try:
         term.wait_for("next step: 1")
         term.send(b"w")
-        term.wait_for("CORRECTING 'move arm up'")
         term.wait_for("KEEP 'move arm up'?")
-        term.send(b"k")
-        term.wait_for("kept: move arm up")
-        assert server.step(frame, TASK, session_id="py-reask", episode_id="r0").motion_used == "move arm up"
-        term.wait_for("no answer: control returned to the policy", timeout=30)
+        term.wait_for("no answer: control returned to the policy")
         assert not server.step(frame, TASK, session_id="py-reask", episode_id="r0").correction_active
     finally:
         term.close()
