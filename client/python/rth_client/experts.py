@@ -12,14 +12,15 @@ import numpy as np
 
 from .sim import ACTION_HIGH, TASKS, TabletopEnv
 
-OPEN, CLOSE = -1.0, 1.0
+# Gripper actions are rates: CLOSE/OPEN move the fingers, HOLD keeps them.
+OPEN, HOLD, CLOSE = -1.0, 0.0, 1.0
 # Hand heights: the finger pads' centers sit 0.04 m below the hand.
 GRASP_Z = 0.062
 PUSH_Z = 0.07
 KNOCK_Z = 0.11
 
 
-def _toward(env: TabletopEnv, target, grip: float, tol: float = 0.004, speed: float = 1.0):
+def _toward(env: TabletopEnv, target, grip: float = HOLD, tol: float = 0.004, speed: float = 1.0):
     """Actions that move the hand to `target` at `speed` times the speed limit, then stop."""
     limit = speed * ACTION_HIGH[1:4]
     while True:
@@ -37,40 +38,44 @@ def _hold(grip: float, n: int):
 
 def _pick_and_carry(env: TabletopEnv, name: str, dest_xy=None, lift: float = 0.15):
     p = env.object_pos(name)
-    yield from _toward(env, [p[0], p[1], 0.12], OPEN)
-    yield from _toward(env, [p[0], p[1], GRASP_Z], OPEN)
-    yield from _hold(CLOSE, 5)
-    yield from _toward(env, [p[0], p[1], lift], CLOSE)
+    yield from _toward(env, [p[0], p[1], 0.12])
+    yield from _toward(env, [p[0], p[1], GRASP_Z])
+    yield from _hold(CLOSE, 2)
+    yield from _hold(HOLD, 3)  # let the fingers settle on the object
+    yield from _toward(env, [p[0], p[1], lift])
     if dest_xy is not None:
-        yield from _toward(env, [dest_xy[0], dest_xy[1], lift], CLOSE)
-        yield from _toward(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01], CLOSE)
-        yield from _hold(OPEN, 5)
-        yield from _toward(env, [dest_xy[0], dest_xy[1], 0.15], OPEN)
+        yield from _toward(env, [dest_xy[0], dest_xy[1], lift])
+        yield from _toward(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01])
+        yield from _hold(OPEN, 2)
+        yield from _hold(HOLD, 3)
+        yield from _toward(env, [dest_xy[0], dest_xy[1], 0.15])
     else:
-        yield from _hold(CLOSE, 3)
+        yield from _hold(HOLD, 3)
 
 
 def _push_left(env: TabletopEnv, target: float = 0.11):
     """Closed-loop pushing: strokes from the cube's right side until it has
     moved `target` to the left."""
     start = env.start["red_cube"]
+    yield from _hold(CLOSE, 2)  # closed fingers make a flat pusher
     for _ in range(3):
         p = env.object_pos("red_cube")
         if p[1] - start[1] >= target:
             return
-        yield from _toward(env, [p[0], p[1] - 0.06, 0.12], CLOSE)
-        yield from _toward(env, [p[0], p[1] - 0.06, PUSH_Z], CLOSE)
+        yield from _toward(env, [p[0], p[1] - 0.06, 0.12])
+        yield from _toward(env, [p[0], p[1] - 0.06, PUSH_Z])
         # Slowly, so the cube slides with the fingers instead of flying off.
-        yield from _toward(env, [p[0], start[1] + target + 0.025, PUSH_Z], CLOSE, speed=0.3)
-        yield from _toward(env, [p[0], start[1] + target + 0.025, 0.12], CLOSE)
+        yield from _toward(env, [p[0], start[1] + target + 0.025, PUSH_Z], speed=0.3)
+        yield from _toward(env, [p[0], start[1] + target + 0.025, 0.12])
 
 
 def _knock(env: TabletopEnv):
     p = env.object_pos("blue_cylinder")
-    yield from _toward(env, [p[0] - 0.07, p[1], 0.15], CLOSE)
-    yield from _toward(env, [p[0] - 0.07, p[1], KNOCK_Z], CLOSE)
-    yield from _toward(env, [p[0] + 0.08, p[1], KNOCK_Z], CLOSE)
-    yield from _hold(CLOSE, 5)
+    yield from _hold(CLOSE, 2)
+    yield from _toward(env, [p[0] - 0.07, p[1], 0.15])
+    yield from _toward(env, [p[0] - 0.07, p[1], KNOCK_Z])
+    yield from _toward(env, [p[0] + 0.08, p[1], KNOCK_Z])
+    yield from _hold(HOLD, 5)
 
 
 def expert_actions(env: TabletopEnv):
@@ -89,7 +94,7 @@ def expert_actions(env: TabletopEnv):
         yield from _push_left(env)
     elif kind == "knock":
         yield from _knock(env)
-    yield np.array([1, 0, 0, 0, 0, 0, 0, 0])
+    yield np.array([1, 0, 0, 0, 0, 0, 0, HOLD])
 
 
 @dataclass

@@ -6,7 +6,9 @@ Conventions (shared with the rth-models action space and labeler):
   action = [terminate, x, y, z, roll, pitch, yaw, gripper] per 10 Hz step;
   x, y, z are position deltas clipped to +-0.05; roll, pitch, yaw rotation
   deltas clipped to +-0.25 rad (+yaw = clockwise seen from above, as the
-  labeler's "rotate arm clockwise"); gripper in [-1, 1], +1 = close.
+  labeler's "rotate arm clockwise"); gripper in [-1, 1] is a rate like the
+  other dimensions: +1 closes (fully closed after two steps), -1 opens, 0 holds
+  the fingers where they are, so "close gripper" labels only closing steps.
 Only yaw is applied to the floating gripper; roll and pitch are accepted and
 ignored (the gripper stays vertical).
 """
@@ -24,6 +26,7 @@ ACTION_NAMES = ["terminate", "x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 ACTION_LOW = np.array([0, -0.05, -0.05, -0.05, -0.25, -0.25, -0.25, -1.0])
 ACTION_HIGH = np.array([1, 0.05, 0.05, 0.05, 0.25, 0.25, 0.25, 1.0])
 CONTROL_HZ = 10
+GRIP_RATE = 1.0  # change of the closedness command (-1 open .. +1 closed) per unit gripper action
 TIMESTEP = 0.002
 SUBSTEPS = int(1 / (CONTROL_HZ * TIMESTEP))
 HOME = np.array([0.0, 0.0, 0.25])
@@ -179,7 +182,7 @@ class TabletopEnv:
         start = self.hand_pos.copy()
         target = np.clip(start + a[1:4], WORKSPACE_LOW, WORKSPACE_HIGH)
         start_yaw, target_yaw = self.hand_yaw, self.hand_yaw + a[6]
-        self.grip = float(np.clip(a[7], -1, 1))
+        self.grip = float(np.clip(self.grip + GRIP_RATE * a[7], -1, 1))
         self._apply_grip()
         for i in range(1, SUBSTEPS + 1):
             f = i / SUBSTEPS

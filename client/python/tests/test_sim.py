@@ -47,7 +47,14 @@ def test_forward_up_and_close_follow_the_labeler_signs(env):
     env.step(act(gripper=-1))
     opened = env.data.qpos[left]
     env.step(act(gripper=1))
-    assert env.data.qpos[left] > opened + 0.01, "+gripper closes"
+    half = env.data.qpos[left]
+    assert half > opened + 0.005, "+gripper closes"
+    env.step(act(gripper=0))
+    env.step(act(gripper=0))
+    held = env.data.qpos[left]
+    assert abs(held - half) < 0.004, "0 holds the fingers where they are"
+    env.step(act(gripper=1))
+    assert env.data.qpos[left] > held + 0.005, "a second +1 closes fully"
 
 
 def test_bad_actions_and_tasks_are_rejected(env):
