@@ -91,7 +91,10 @@ def run_fleet(k: int, base: RobotConfig, start_timeout_s: float = 120.0) -> dict
 
 def summarize(run: dict) -> dict:
     steps = np.array(run["steps"], dtype=np.float64).reshape(-1, len(STEP_FIELDS))
-    pct = lambda col, ps: {f"p{p}": float(np.percentile(steps[:, col], p)) for p in ps} if len(steps) else {}
+
+    def pct(col, ps):
+        return {f"p{p}": float(np.percentile(steps[:, col], p)) for p in ps} if len(steps) else {}
+
     episodes = run["episodes"]
     batch = steps[:, 4].astype(int) if len(steps) else np.array([], dtype=int)
     return {
@@ -118,11 +121,13 @@ def table(summaries: list[dict]) -> str:
         "| robots | steps | steps/s | p50 ms | p95 ms | p99 ms | queue p50 ms | queue p95 ms | mean batch | max batch | errors | episodes | success |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
+    def f(d, key):
+        return f"{d[key]:.1f}" if d.get(key) is not None else "n/a"
+
     for s in summaries:
         lat, q, b = s["client_latency_ms"], s["server_queue_wait_ms"], s["batch_size"]
         errors = ", ".join(f"{k} {v}" for k, v in sorted(s["errors"].items())) or "none"
         success = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
-        f = lambda d, key: f"{d[key]:.1f}" if d.get(key) is not None else "n/a"
         rows.append(
             f"| {s['robots']} | {s['steps']} | {s['steps_per_s']:.1f} | {f(lat, 'p50')} | {f(lat, 'p95')} | {f(lat, 'p99')} |"
             f" {f(q, 'p50')} | {f(q, 'p95')} | {f(b, 'mean')} | {b['max'] if b['max'] is not None else 'n/a'} | {errors} | {s['episodes']} | {success} |"

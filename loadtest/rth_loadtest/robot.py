@@ -26,8 +26,6 @@ class RobotConfig:
 
 def run_robot(cfg: RobotConfig, ready, start, results) -> None:
     """Process entry point: signals `ready`, waits for `start`, puts one dict on `results`."""
-    import grpc
-
     from rth_client.client import RthClient
     from rth_client.run import run_episode
     from rth_client.sim import TabletopEnv
@@ -61,10 +59,7 @@ def run_robot(cfg: RobotConfig, ready, start, results) -> None:
                 honor_terminate=cfg.honor_terminate, on_step=record, deadline=deadline,
             )
             episodes.append({"task": task, "seed": seed, "success": rep.success, "steps": rep.steps})
-        except grpc.RpcError as e:
-            errors[_code(e)] += 1
-            time.sleep(0.1)
-        except Exception as e:
+        except Exception as e:  # grpc.RpcError carries a status code; anything else counts by type
             errors[_code(e)] += 1
             time.sleep(0.1)
         k += 1

@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     env = TabletopEnv()
-    print(f"| task | episodes | success |\n|---|---:|---:|")
+    print("| task | episodes | success |\n|---|---:|---:|")
     for task in TASKS:
         wins = sum(run_expert(env, task, args.seed + i).success for i in range(args.episodes))
         print(f"| {task} | {args.episodes} | {100 * wins / args.episodes:.0f}% |", flush=True)
