@@ -141,7 +141,9 @@ def screen_lines(target: str, info, session_id: str, watcher: Watcher, operator:
     trained = "trained" if info.trained else "UNTRAINED: its motions and actions are meaningless"
     lines = [f"rth console | session {session_id} @ {target} | checkpoint {info.name} ({trained})", ""]
     e = watcher.latest
-    if e is None or (e.snapshot and not e.task):
+    if e is None:
+        lines.append(f"connecting to {target} ...")
+    elif e.snapshot and not e.task:
         lines.append("waiting for the session's first step ...")
     else:
         step = f"next step: {e.step_index}" if e.snapshot else f"step: {e.step_index}"

@@ -86,7 +86,7 @@ def console(server, session, reask=30.0):
 def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server, frame):
     term = console(server, "py-console")
     try:
-        term.wait_for("waiting for the session's first step")
+        term.wait_for("waiting for the session's first step")  # subscribed: the snapshot came
         first = server.step(frame, TASK, session_id="py-console", episode_id="c0")
         screen = term.wait_for(f"step: {first.step_index}")
         assert "UNTRAINED" in screen and f"predicted motion: {first.predicted_motion}" in screen
