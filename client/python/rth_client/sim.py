@@ -68,6 +68,8 @@ def scene_xml(image_size: int) -> str:
     <body name="hand" pos="0 0 0.25">
       <freejoint name="hand"/>
       <geom type="box" size="0.02 0.045 0.01" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0" mass="0.3"/>
+      <!-- Looks straight down between the fingers; image up is +x (forward). -->
+      <camera name="wrist" pos="0 0 -0.012" xyaxes="0 -1 0 1 0 0" fovy="75"/>
       <body name="finger_left" pos="0 0.03 -0.04">
         <joint name="finger_left" type="slide" axis="0 -1 0" range="0 0.03" damping="5"/>
         <geom type="box" size="0.008 0.005 0.016" rgba="0.2 0.2 0.2 1" friction="2 0.01 0.001" condim="4" mass="0.02" solref="0.004 1"/>
@@ -193,6 +195,7 @@ class TabletopEnv:
         return self.render()
 
     def render(self, camera: str = "front") -> np.ndarray:
+        """An RGB frame from the "front" or the "wrist" camera, image_size square."""
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera=camera)

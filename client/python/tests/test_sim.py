@@ -91,3 +91,24 @@ def test_a_no_op_episode_does_not_succeed(env):
         for _ in range(3):
             env.step(act())
         assert not env.success(), task
+
+
+def _red_columns(img):
+    red = (img[..., 0].astype(int) - img[..., 1].astype(int)) > 80
+    return np.nonzero(red)[1]
+
+
+def test_the_wrist_camera_looks_down_between_the_fingers(env):
+    from rth_client.experts import _toward
+
+    env.reset("pick the red cube", seed=3)
+    p = env.object_pos("red_cube")
+    for a in _toward(env, [p[0], p[1], 0.12]):
+        env.step(a)
+    wrist = env.render("wrist")
+    assert wrist.shape == (env.image_size, env.image_size, 3)
+    centre = wrist[36:60, 36:60].astype(int)
+    assert (centre[..., 0] - centre[..., 1]).mean() > 80, "the red cube is below the hand, in the image centre"
+    before = _red_columns(wrist).mean()
+    env.step(act(y=0.02))  # move arm left: the cube shifts toward the image's right
+    assert _red_columns(env.render("wrist")).mean() > before + 3
