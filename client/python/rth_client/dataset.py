@@ -155,7 +155,9 @@ def collect(
         raise FileExistsError(f"{root} is not empty; pass overwrite=True (--overwrite) to replace it")
     (root / "meta").mkdir(parents=True, exist_ok=True)
     (root / "data").mkdir(parents=True, exist_ok=True)
-    (root / "meta" / "info.json").unlink(missing_ok=True)
+    # An overwritten dataset must not keep chunks or metadata of the old one.
+    for stale in [root / "meta" / "info.json", root / "meta" / "episodes.jsonl", *(root / "data").glob("chunk-*.parquet*")]:
+        stale.unlink(missing_ok=True)
 
     env = TabletopEnv(image_size=labeler.image_size)
     jobs = [(task, seed + i) for task in tasks for i in range(episodes_per_task)]

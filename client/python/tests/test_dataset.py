@@ -86,3 +86,15 @@ def test_an_interrupted_collection_is_not_read(tmp_path):
     (tmp_path / "meta").mkdir()
     with pytest.raises(FileNotFoundError, match="interrupted"):
         dataset.read(tmp_path)
+
+
+def test_overwrite_leaves_no_chunk_of_the_old_dataset(tmp_path, rth_models_bin):
+    root = tmp_path / "demo"
+    labeler = dataset.CliLabeler(binary=rth_models_bin)
+    try:
+        dataset.collect(root, labeler, TASKS, 1, max_steps=3, chunk_episodes=1, progress=False)
+        info = dataset.collect(root, labeler, TASKS[:1], 1, max_steps=3, overwrite=True, progress=False)
+    finally:
+        labeler.close()
+    assert sorted(p.name for p in (root / "data").iterdir()) == ["chunk-000.parquet"]
+    assert info["total_episodes"] == 1 and len(dataset.read(root).episodes) == 1
