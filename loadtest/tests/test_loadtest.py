@@ -13,7 +13,7 @@ def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
     code = main(["--server", server.target, "--robots", "1,2", "--duration", "2", "--max-steps", "5", "--hz", "20", "--out", str(out)])
     assert code == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["checkpoint"] == {"name": "rth-tiny-untrained", "trained": False}
+    assert report["checkpoint"] == {"name": "rth-tabletop", "trained": True}
     by_k = {r["robots"]: r for r in report["results"]}
     assert set(by_k) == {1, 2}
     for k, r in by_k.items():
@@ -24,7 +24,7 @@ def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
         assert len(report["steps"][str(k)]["rows"]) == r["steps"]
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| 2 |" in (out / "report.md").read_text()
-    assert "UNTRAINED" in capsys.readouterr().out
+    assert "UNTRAINED" not in capsys.readouterr().out
 
 
 def test_an_unreachable_server_is_counted_as_errors_not_a_hang():

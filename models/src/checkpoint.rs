@@ -252,6 +252,66 @@ pub fn init_checkpoint(dir: &Path, opts: &InitOptions) -> Result<CheckpointConfi
             opts.storage
         )));
     }
+    let (config, tokenizer_json) = fresh_config(opts)?;
+    let tensors = seeded_weights(&config.architecture, opts.seed)?
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.to_dtype(opts.storage)?)))
+        .collect::<candle_core::Result<_>>()?;
+    write_checkpoint(dir, &config, &tokenizer_json, &tensors)?;
+    Ok(config)
+}
+
+/// The initial weights of `arch`, drawn from each parameter's init hint by a
+/// generator seeded with `seed`: the same seed gives the same weights.
+pub fn seeded_weights(arch: &ArchConfig, seed: u64) -> Result<HashMap<String, Tensor>> {
+    let init = SeededInit(Arc::new(InitState {
+        rng: Mutex::new(StdRng::seed_from_u64(seed)),
+        created: Mutex::new(HashMap::new()),
+    }));
+    let vb = VarBuilder::from_backend(Box::new(init.clone()), DType::F32, Device::Cpu);
+    RthModel::new(arch, vb, Kernels::Fused)?;
+    let created = init.0.created.lock().expect("not poisoned").clone();
+    Ok(created)
+}
+
+/// Writes a checkpoint directory. Each file is written beside its final name
+/// and renamed into place, weights before config, so a reader never sees a
+/// half-written file.
+pub fn write_checkpoint(
+    dir: &Path,
+    config: &CheckpointConfig,
+    tokenizer_json: &str,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<()> {
+    config.validate()?;
+    std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ModelError::Io { path, source }
+    };
+    let place = |file: &str, write: &dyn Fn(&Path) -> Result<()>| -> Result<()> {
+        let path: PathBuf = dir.join(file);
+        let tmp = dir.join(format!("{file}.tmp"));
+        write(&tmp)?;
+        std::fs::rename(&tmp, &path).map_err(io(&path))
+    };
+    place(TOKENIZER_FILE, &|p| {
+        std::fs::write(p, tokenizer_json).map_err(io(p))
+    })?;
+    place(WEIGHTS_FILE, &|p| {
+        Ok(candle_core::safetensors::save(tensors, p)?)
+    })?;
+    place(CONFIG_FILE, &|p| {
+        std::fs::write(p, config.to_json()).map_err(io(p))
+    })
+}
+
+/// The config and `tokenizer.json` of a new checkpoint of `opts.preset`,
+/// marked untrained (training replaces that once it has trained).
+pub fn fresh_config(opts: &InitOptions) -> Result<(CheckpointConfig, String)> {
     let tokenizer_json = build_tokenizer_json(opts.action_space.bins);
     let tokenizer = PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), opts.action_space.bins)?;
     let architecture =
@@ -274,32 +334,8 @@ pub fn init_checkpoint(dir: &Path, opts: &InitOptions) -> Result<CheckpointConfi
         action_space: opts.action_space.clone(),
         prompts: Default::default(),
         max_motion_tokens: 10,
+        training_run: None,
     };
     config.validate()?;
-    let init = SeededInit(Arc::new(InitState {
-        rng: Mutex::new(StdRng::seed_from_u64(opts.seed)),
-        created: Mutex::new(HashMap::new()),
-    }));
-    let vb = VarBuilder::from_backend(Box::new(init.clone()), DType::F32, Device::Cpu);
-    RthModel::new(&config.architecture, vb, Kernels::Fused)?;
-    let tensors: HashMap<String, Tensor> = init
-        .0
-        .created
-        .lock()
-        .expect("not poisoned")
-        .iter()
-        .map(|(k, t)| Ok((k.clone(), t.to_dtype(opts.storage)?)))
-        .collect::<candle_core::Result<_>>()?;
-    std::fs::create_dir_all(dir).map_err(|source| ModelError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    let write = |file: &str, bytes: &[u8]| -> Result<()> {
-        let path: PathBuf = dir.join(file);
-        std::fs::write(&path, bytes).map_err(|source| ModelError::Io { path, source })
-    };
-    write(CONFIG_FILE, config.to_json().as_bytes())?;
-    write(TOKENIZER_FILE, tokenizer.to_json()?.as_bytes())?;
-    candle_core::safetensors::save(&tensors, dir.join(WEIGHTS_FILE))?;
-    Ok(config)
+    Ok((config, tokenizer.to_json()?))
 }

@@ -153,6 +153,40 @@ pub struct CheckpointConfig {
     pub prompts: PromptTemplates,
     /// Longest motion phrase, in tokens, a motion query may generate.
     pub max_motion_tokens: usize,
+    /// How a trained checkpoint was made (`rth-models train`); absent for untrained ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_run: Option<TrainingRun>,
+}
+
+/// The record of the training run that produced a checkpoint's weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingRun {
+    /// The exact command line.
+    pub command: String,
+    /// `rt-h` (motion and action queries) or `flat` (RT-2-style action query only).
+    pub objective: String,
+    pub datasets: Vec<TrainingData>,
+    pub seed: u64,
+    pub steps: u64,
+    pub batch_frames: usize,
+    pub peak_lr: f64,
+    /// Optimizer step whose weights these are (the best validation action MSE).
+    pub best_step: u64,
+    /// Normalized action MSE on the validation episodes at `best_step`.
+    pub best_val_action_mse: f64,
+    pub train_episodes: usize,
+    pub val_episodes: usize,
+    pub wall_seconds: f64,
+}
+
+/// One dataset a checkpoint was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingData {
+    pub path: String,
+    pub episodes: usize,
+    pub frames: usize,
+    /// Seeds of the episodes used, as first..=last.
+    pub seeds: String,
 }
 
 impl CheckpointConfig {
@@ -217,6 +251,7 @@ mod tests {
             action_space: space,
             prompts: Default::default(),
             max_motion_tokens: 10,
+            training_run: None,
         }
     }
 

@@ -13,6 +13,8 @@
 //! - [`image_input`]: JPEG/PNG/raw frames to normalized tensors.
 //! - [`corrections`]: the format of the server's correction recording, and its reader.
 //! - [`dataset`]: the reader of `rth-dataset/1` demonstration datasets (Parquet, PNG frames).
+//! - [`training`]: training both queries (or the flat baseline) on datasets, with resumable runs.
+//! - [`eval`]: offline evaluation: action MSE by motion source, motion accuracy, forced motions.
 
 pub mod action;
 pub mod checkpoint;
@@ -21,6 +23,7 @@ pub mod corrections;
 pub mod dataset;
 pub mod decoding;
 pub mod error;
+pub mod eval;
 pub mod image_input;
 pub mod model;
 pub mod motion;
@@ -29,6 +32,7 @@ pub mod policy;
 pub mod prompts;
 pub mod stats;
 pub mod threads;
+pub mod training;
 pub mod vocab;
 
 pub use action::{ActionDim, ActionSpace, ActionTokenizer, DimKind};
@@ -43,8 +47,18 @@ pub use motion::{LanguageMotion, MotionLabeler};
 pub use policy::{Policy, StepInput, StepMode, StepOutput};
 pub use stats::StatsSnapshot;
 
-/// Where the committed default checkpoint lives, relative to this crate.
-pub const DEFAULT_CHECKPOINT_DIR: &str = concat!(
+/// Where the committed default checkpoint lives: the RT-H policy trained on
+/// the simulator's five tasks (`checkpoints/rth-tabletop/README.md`).
+pub const DEFAULT_CHECKPOINT_DIR: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/rth-tabletop");
+
+/// The flat RT-2-style baseline trained on the same data, steps and seed.
+pub const FLAT_CHECKPOINT_DIR: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/checkpoints/rth-tabletop-flat");
+
+/// A randomly initialized (UNTRAINED) checkpoint, kept for tests that need a
+/// fixed random model.
+pub const UNTRAINED_CHECKPOINT_DIR: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/checkpoints/rth-tiny-untrained"
 );

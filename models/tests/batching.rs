@@ -13,7 +13,7 @@ use rth_models::{
 };
 
 fn policy() -> Policy {
-    load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap()
+    load_policy_dir(rth_models::UNTRAINED_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap()
 }
 
 fn frames(policy: &Policy, n: usize) -> Vec<Tensor> {

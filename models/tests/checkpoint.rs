@@ -1,4 +1,5 @@
 //! Checkpoint directories: the committed untrained checkpoint answers queries
+//! (and the shipped trained ones still give their recorded answers)
 //! from a PNG; broken checkpoints fail to load with errors that name the problem.
 
 use std::collections::HashMap;
@@ -13,7 +14,7 @@ use rth_models::{
 };
 
 fn committed() -> PathBuf {
-    PathBuf::from(rth_models::DEFAULT_CHECKPOINT_DIR)
+    PathBuf::from(rth_models::UNTRAINED_CHECKPOINT_DIR)
 }
 
 fn copy_committed() -> tempfile::TempDir {
@@ -54,7 +55,7 @@ fn edit_config(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
 }
 
 #[test]
-fn committed_checkpoint_is_labeled_untrained_and_answers_from_a_png() {
+fn the_untrained_checkpoint_is_labeled_untrained_and_answers_from_a_png() {
     let policy = load_policy_dir(&committed(), &Device::Cpu).unwrap();
     assert!(!policy.config.trained);
     assert!(policy.config.training.contains("UNTRAINED"));
@@ -189,4 +190,64 @@ fn configs_that_contradict_the_weights_or_tokenizer_are_rejected() {
     std::fs::write(dir.path().join(TOKENIZER_FILE), b"[]").unwrap();
     let err = load_error(dir.path());
     assert!(err.contains("tokenizer.json"), "{err}");
+}
+
+/// What `tests/fixtures/shipped-tokens.json` records: the shipped checkpoints'
+/// answers on a fixed simulator frame, written when they were committed.
+#[derive(serde::Deserialize)]
+struct RecordedAnswers {
+    image: String,
+    task: String,
+    motion: String,
+    rth_action_tokens: Vec<u32>,
+    rth_predicted_motion: String,
+    flat_action_tokens: Vec<u32>,
+}
+
+#[test]
+fn the_shipped_checkpoints_are_trained_and_still_give_their_recorded_answers() {
+    let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let recorded: RecordedAnswers =
+        serde_json::from_slice(&std::fs::read(fixtures.join("shipped-tokens.json")).unwrap())
+            .unwrap();
+    let png = std::fs::read(fixtures.join(&recorded.image)).unwrap();
+    for (dir, objective) in [
+        (rth_models::DEFAULT_CHECKPOINT_DIR, "rt-h"),
+        (rth_models::FLAT_CHECKPOINT_DIR, "flat"),
+    ] {
+        let size: u64 = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().metadata().unwrap().len())
+            .sum();
+        assert!(size < 20 << 20, "{dir} is {size} bytes");
+        let policy = load_policy_dir(Path::new(dir), &Device::Cpu).unwrap();
+        assert!(policy.config.trained, "{dir}");
+        assert!(policy.config.training.starts_with("TRAINED"), "{dir}");
+        let run = policy.config.training_run.as_ref().unwrap();
+        assert_eq!(run.objective, objective);
+        assert!(run.command.contains("rth-models train"), "{}", run.command);
+        let images = policy.encode_frames(&[Frame::Encoded(&png)]).unwrap();
+        let input = StepInput {
+            image: &images[0],
+            task: &recorded.task,
+            previous_motion: Some(&recorded.motion),
+        };
+        if objective == "flat" {
+            let out = policy.step(&[input], StepMode::Flat).unwrap().remove(0);
+            assert_eq!(
+                out.bins, recorded.flat_action_tokens,
+                "{dir}: weights changed"
+            );
+        } else {
+            let out = policy.step(&[input], StepMode::Async).unwrap().remove(0);
+            assert_eq!(
+                out.bins, recorded.rth_action_tokens,
+                "{dir}: weights changed"
+            );
+            assert_eq!(
+                out.predicted_motion.as_deref(),
+                Some(recorded.rth_predicted_motion.as_str())
+            );
+        }
+    }
 }

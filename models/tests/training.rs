@@ -117,3 +117,212 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
     let l = loss.to_scalar::<f32>().unwrap();
     assert!(l.is_finite() && l > 0.0);
 }
+
+mod runs {
+    //! `rth_models::training::train` on the committed dataset fixture.
+
+    use std::path::{Path, PathBuf};
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    use candle_core::Device;
+    use rth_models::training::examples::Augmentation;
+    use rth_models::training::{read_log, train, Progress, TrainOptions, BEST_DIR, LOG_FILE};
+    use rth_models::{load_policy_dir, Frame, StepInput, StepMode};
+
+    fn fixture() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dataset-tiny")
+    }
+
+    fn options(out: &Path, steps: u64, flat: bool) -> TrainOptions {
+        TrainOptions {
+            datasets: vec![fixture()],
+            out: out.to_path_buf(),
+            name: "test-run".into(),
+            preset: "tiny".into(),
+            flat,
+            steps,
+            batch_frames: 4,
+            peak_lr: 1e-3,
+            warmup_steps: 2,
+            final_lr_fraction: 0.1,
+            max_grad_norm: 1.0,
+            weight_decay: 0.01,
+            seed: 7,
+            val_fraction: 0.5,
+            val_steps: 3,
+            eval_every: 4,
+            checkpoint_every: 4,
+            augmentation: Augmentation::default(),
+            // The fixture's two episodes are cut short, so neither succeeded.
+            include_failed: true,
+            resume: false,
+            command: "test".into(),
+        }
+    }
+
+    fn mean(xs: &[f64]) -> f64 {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+
+    #[test]
+    fn training_lowers_the_loss_and_writes_a_checkpoint_that_serves() {
+        let out = tempfile::tempdir().unwrap();
+        let outcome = train(
+            options(out.path(), 24, false),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(outcome.last_step, 24);
+        assert!(!outcome.interrupted);
+        let log = read_log(&out.path().join(LOG_FILE)).unwrap();
+        assert_eq!(log.len(), 24);
+        assert!(
+            log.iter().all(|l| l.motion_loss.is_some()),
+            "RT-H trains both queries"
+        );
+        let losses: Vec<f64> = log.iter().map(|l| l.loss).collect();
+        let (first, last) = (mean(&losses[..4]), mean(&losses[20..]));
+        assert!(last < 0.5 * first, "loss went from {first} to {last}");
+        assert!(log.iter().filter(|l| l.val_action_mse.is_some()).count() >= 6);
+
+        let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        assert!(policy.config.trained);
+        let run = policy.config.training_run.as_ref().unwrap();
+        assert_eq!(
+            (run.objective.as_str(), run.steps, run.seed),
+            ("rt-h", 24, 7)
+        );
+        assert_eq!(run.best_step, outcome.best_step);
+        let png = std::fs::read(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tabletop.png"),
+        )
+        .unwrap();
+        let images = policy.encode_frames(&[Frame::Encoded(&png)]).unwrap();
+        let step = policy
+            .step(
+                &[StepInput {
+                    image: &images[0],
+                    task: "pick the red cube",
+                    previous_motion: None,
+                }],
+                StepMode::Sync,
+            )
+            .unwrap();
+        assert_eq!(step[0].action.len(), 8);
+    }
+
+    #[test]
+    fn flat_training_has_no_motion_query() {
+        let out = tempfile::tempdir().unwrap();
+        train(
+            options(out.path(), 4, true),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let log = read_log(&out.path().join(LOG_FILE)).unwrap();
+        assert!(log.iter().all(|l| l.motion_loss.is_none()));
+        let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        assert_eq!(policy.config.training_run.unwrap().objective, "flat");
+    }
+
+    #[test]
+    fn a_stopped_run_resumes_where_it_stopped_and_matches_an_uninterrupted_one() {
+        let straight = tempfile::tempdir().unwrap();
+        train(
+            options(straight.path(), 10, false),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+
+        let out = tempfile::tempdir().unwrap();
+        let stop = AtomicBool::new(false);
+        let first = train(options(out.path(), 10, false), &stop, |p| {
+            if let Progress::Step(line) = p {
+                if line.step == 6 {
+                    stop.store(true, Ordering::SeqCst);
+                }
+            }
+        })
+        .unwrap();
+        assert!(first.interrupted);
+        assert_eq!(first.last_step, 6);
+        // The interrupted run left a loadable checkpoint.
+        load_policy_dir(&out.path().join("last"), &Device::Cpu).unwrap();
+        let err = train(
+            options(out.path(), 10, false),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("--resume"), "{err}");
+
+        let resumed = train(
+            TrainOptions {
+                resume: true,
+                ..options(out.path(), 10, false)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(resumed.last_step, 10);
+        let log = read_log(&out.path().join(LOG_FILE)).unwrap();
+        let steps: Vec<u64> = log.iter().map(|l| l.step).collect();
+        assert_eq!(steps, (1..=10).collect::<Vec<_>>());
+        let reference = read_log(&straight.path().join(LOG_FILE)).unwrap();
+        for (a, b) in log.iter().zip(&reference) {
+            assert!(
+                (a.loss - b.loss).abs() < 1e-3 * b.loss.abs().max(1.0),
+                "step {}: resumed loss {} vs uninterrupted {}",
+                a.step,
+                a.loss,
+                b.loss
+            );
+        }
+    }
+
+    #[test]
+    fn eval_prints_the_offline_and_forced_motion_tables() {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_rth-models"))
+            .args([
+                "eval",
+                "--include-failed",
+                "--forced-steps",
+                "3",
+                "--threads",
+                "1",
+            ])
+            .arg("--data")
+            .arg(fixture())
+            .arg("--checkpoint")
+            .arg(rth_models::UNTRAINED_CHECKPOINT_DIR)
+            .arg("--flat-checkpoint")
+            .arg(rth_models::UNTRAINED_CHECKPOINT_DIR)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            stdout.contains("6 held-out steps from 2 episodes"),
+            "{stdout}"
+        );
+        for row in [
+            "none (flat, RT-2)",
+            "predicted from the previous frame (async)",
+            "predicted from the same frame (sync)",
+            "labeled (ground truth)",
+            "| move arm forward |",
+            "| close gripper |",
+        ] {
+            assert!(stdout.contains(row), "{row:?} missing from\n{stdout}");
+        }
+    }
+}

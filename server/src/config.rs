@@ -15,7 +15,7 @@ pub struct ServerConfig {
     /// HTTP (JSON, metrics, health) listen address.
     #[arg(long, env = "RTH_HTTP_ADDR", default_value = "127.0.0.1:8080")]
     pub http_addr: SocketAddr,
-    /// Checkpoint directory; the embedded untrained checkpoint when unset.
+    /// Checkpoint directory; the embedded trained `rth-tabletop` when unset.
     #[arg(long, env = "RTH_CHECKPOINT")]
     pub checkpoint: Option<PathBuf>,
     /// Model threads (RAYON_NUM_THREADS is set to this).

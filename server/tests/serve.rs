@@ -75,7 +75,11 @@ async fn grpc_step_stream_model_and_label() {
         .await
         .unwrap()
         .into_inner();
-    assert!(!model.trained, "the embedded checkpoint is untrained");
+    assert!(
+        model.trained,
+        "the embedded default checkpoint is the trained one"
+    );
+    assert_eq!(model.name, "rth-tabletop");
     assert_eq!(model.action_space.len(), 8);
     let r = c
         .step(step_req("g1", pb::QueryingMode::Async))
@@ -354,7 +358,7 @@ async fn http_steps_corrections_and_info() {
         .json()
         .await
         .unwrap();
-    assert_eq!(model["trained"], false);
+    assert_eq!(model["trained"], true);
 
     let form = reqwest::multipart::Form::new()
         .part(

@@ -1,6 +1,11 @@
 """Scripted experts: one waypoint controller per task, producing the same
 8-dimensional delta actions a policy would. `rth-sim-experts` measures their
-success rates over random initial states."""
+success rates over random initial states.
+
+The experts never wait a fixed number of steps: a policy that sees only the
+current frame cannot count, so a demonstration that holds still for k steps
+and then moves teaches it to hold still forever. Every action is a function
+of what the scene shows (waits last until the scene changes)."""
 
 from __future__ import annotations
 
@@ -41,16 +46,12 @@ def _pick_and_carry(env: TabletopEnv, name: str, dest_xy=None, lift: float = 0.1
     yield from _toward(env, [p[0], p[1], 0.12])
     yield from _toward(env, [p[0], p[1], GRASP_Z])
     yield from _hold(CLOSE, 2)
-    yield from _hold(HOLD, 3)  # let the fingers settle on the object
     yield from _toward(env, [p[0], p[1], lift])
     if dest_xy is not None:
         yield from _toward(env, [dest_xy[0], dest_xy[1], lift])
         yield from _toward(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01])
         yield from _hold(OPEN, 2)
-        yield from _hold(HOLD, 3)
         yield from _toward(env, [dest_xy[0], dest_xy[1], 0.15])
-    else:
-        yield from _hold(HOLD, 3)
 
 
 def _push_left(env: TabletopEnv, target: float = 0.11):
@@ -75,7 +76,10 @@ def _knock(env: TabletopEnv):
     yield from _toward(env, [p[0] - 0.07, p[1], 0.15])
     yield from _toward(env, [p[0] - 0.07, p[1], KNOCK_Z])
     yield from _toward(env, [p[0] + 0.08, p[1], KNOCK_Z])
-    yield from _hold(HOLD, 5)
+    for _ in range(10):  # until the cylinder is seen to be down
+        if env.object_up("blue_cylinder")[2] < 0.5:
+            return
+        yield np.array([0, 0, 0, 0, 0, 0, 0, HOLD])
 
 
 def expert_actions(env: TabletopEnv):
@@ -138,3 +142,117 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# -- reactive experts -----------------------------------------------------------
+# The same strategies as the scripted experts above, as functions of the current
+# state: what the expert would do now, from wherever the robot is. A scripted
+# operator uses them to judge a policy's motion mid-episode.
+TOL = 0.004
+
+
+def _move(env: TabletopEnv, target, grip: float = HOLD, speed: float = 1.0) -> np.ndarray:
+    limit = speed * ACTION_HIGH[1:4]
+    step = np.clip(np.asarray(target, dtype=np.float64) - env.hand_pos, -limit, limit)
+    return np.array([0, *step, 0, 0, 0, grip])
+
+
+def _at(env: TabletopEnv, target) -> bool:
+    return bool(np.linalg.norm(np.asarray(target) - env.hand_pos) <= TOL)
+
+
+def _terminate() -> np.ndarray:
+    return np.array([1, 0, 0, 0, 0, 0, 0, HOLD])
+
+
+def _holding(env: TabletopEnv, name: str) -> bool:
+    between_fingers = env.gripper_pos() - [0, 0, 0.04]
+    return env.grip > 0.5 and bool(np.linalg.norm(env.object_pos(name) - between_fingers) < 0.03)
+
+
+def _reactive_pick_and_carry(env: TabletopEnv, name: str, dest_xy=None) -> np.ndarray:
+    p = env.object_pos(name)
+    hand = env.hand_pos
+    if _holding(env, name):
+        if dest_xy is None:
+            return _terminate() if hand[2] >= 0.15 - TOL else _move(env, [hand[0], hand[1], 0.15])
+        if np.linalg.norm(hand[:2] - dest_xy) > TOL:
+            if hand[2] < 0.15 - TOL:
+                return _move(env, [hand[0], hand[1], 0.15])
+            return _move(env, [dest_xy[0], dest_xy[1], 0.15])
+        if hand[2] > GRASP_Z + 0.01 + TOL:
+            return _move(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01])
+        return np.array([0, 0, 0, 0, 0, 0, 0, OPEN])
+    if dest_xy is not None and np.linalg.norm(p[:2] - dest_xy) < 0.03 and p[2] < 0.05:
+        # Released at the destination: open fully, back off upward, stop.
+        if env.grip > -1:
+            return np.array([0, 0, 0, 0, 0, 0, 0, OPEN])
+        return _terminate() if hand[2] >= 0.15 - TOL else _move(env, [hand[0], hand[1], 0.15])
+    if np.linalg.norm(hand[:2] - p[:2]) <= 0.006:
+        if hand[2] > GRASP_Z + TOL:
+            return _move(env, [p[0], p[1], GRASP_Z], grip=OPEN if env.grip > -1 else HOLD)
+        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
+    grip = OPEN if env.grip > -1 else HOLD
+    return _move(env, [p[0], p[1], 0.12], grip=grip)
+
+
+def _reactive_push_left(env: TabletopEnv, target: float = 0.11) -> np.ndarray:
+    start = env.start["red_cube"]
+    p = env.object_pos("red_cube")
+    hand = env.hand_pos
+    if p[1] - start[1] >= target:
+        return _terminate() if hand[2] >= 0.12 - TOL else _move(env, [hand[0], hand[1], 0.12])
+    if env.grip < 1:
+        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
+    behind = [p[0], p[1] - 0.06]
+    if hand[2] < 0.09 and abs(hand[0] - p[0]) < 0.01 and p[1] - 0.08 < hand[1] < p[1]:
+        return _move(env, [p[0], start[1] + target + 0.025, PUSH_Z], speed=0.3)
+    if np.linalg.norm(hand[:2] - behind) <= 0.006:
+        return _move(env, [behind[0], behind[1], PUSH_Z])
+    if hand[2] < 0.12 - TOL and np.linalg.norm(hand[:2] - p[:2]) < 0.06:
+        return _move(env, [hand[0], hand[1], 0.12])
+    return _move(env, [behind[0], behind[1], 0.12])
+
+
+def _reactive_knock(env: TabletopEnv) -> np.ndarray:
+    if env.object_up("blue_cylinder")[2] < 0.5:
+        return _terminate()
+    if env.grip < 1:
+        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
+    p = env.object_pos("blue_cylinder")
+    hand = env.hand_pos
+    if hand[2] <= KNOCK_Z + TOL and abs(hand[1] - p[1]) < 0.01 and hand[0] < p[0] + 0.08 - TOL:
+        return _move(env, [p[0] + 0.08, p[1], KNOCK_Z])
+    start = [p[0] - 0.07, p[1]]
+    if np.linalg.norm(hand[:2] - start) <= 0.006:
+        return _move(env, [start[0], start[1], KNOCK_Z])
+    return _move(env, [start[0], start[1], 0.15])
+
+
+def expert_action_now(env: TabletopEnv) -> np.ndarray:
+    """The action the task's expert would take from the env's current state."""
+    kind = TASKS[env.task]
+    if kind == "pick":
+        return _reactive_pick_and_carry(env, "red_cube")
+    if kind == "place":
+        return _reactive_pick_and_carry(env, "red_cube", dest_xy=np.array([0.15, -0.15]))
+    if kind == "near":
+        b, g = env.start["blue_cube"], env.start["green_cube"]
+        away = (g[:2] - b[:2]) / max(np.linalg.norm(g[:2] - b[:2]), 1e-6)
+        return _reactive_pick_and_carry(env, "green_cube", dest_xy=env.object_pos("blue_cube")[:2] + 0.06 * away)
+    if kind == "push_left":
+        return _reactive_push_left(env)
+    if kind == "knock":
+        return _reactive_knock(env)
+    raise AssertionError(kind)
+
+
+def run_reactive_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80) -> bool:
+    """One episode driven by `expert_action_now` alone; returns success."""
+    env.reset(task, seed)
+    for _ in range(max_steps):
+        a = expert_action_now(env)
+        env.step(a)
+        if a[0] >= 0.5:
+            break
+    return bool(env.success())

@@ -9,7 +9,8 @@ from rth_client.sim import ACTION_NAMES, TabletopEnv
 
 def test_an_episode_runs_end_to_end_with_well_formed_actions(server):
     info = server.model_info()
-    assert info.trained is False
+    assert info.trained is True, "a server started with no flags serves the trained default"
+    assert info.name == "rth-tabletop"
     assert [d.name for d in info.action_space] == ACTION_NAMES
     env = TabletopEnv(image_size=info.image_size)
     frame = env.reset("pick the red cube", seed=0)
@@ -76,7 +77,6 @@ def test_run_episode_with_and_without_overlap(server, overlap):
     env.close()
     assert report.steps == 5 and not report.terminated
     assert len(report.client_ms) == len(report.motions) == 5
-    assert report.success is False, "the untrained checkpoint does not push the cube"
 
 
 def test_the_run_command_reports_and_saves_a_gif(server, tmp_path, capsys):
@@ -87,7 +87,8 @@ def test_the_run_command_reports_and_saves_a_gif(server, tmp_path, capsys):
     gif, out = tmp_path / "ep{episode}.gif", tmp_path / "run.json"
     assert main(["--server", server.target, "--episodes", "2", "--max-steps", "3", "--hz", "0", "--ignore-terminate", "--gif", str(gif), "--json", str(out)]) == 0
     printed = capsys.readouterr()
-    assert "episode 1 seed 1: failure, 3 steps" in printed.out and "UNTRAINED" in printed.err
+    assert "episode 1 seed 1: failure, 3 steps" in printed.out, "no task is done in 3 steps"
+    assert "UNTRAINED" not in printed.err
     assert Image.open(tmp_path / "ep0.gif").n_frames == 3
     reports = json.loads(out.read_text())
     assert [r["steps"] for r in reports] == [3, 3]

@@ -112,3 +112,25 @@ def test_the_wrist_camera_looks_down_between_the_fingers(env):
     before = _red_columns(wrist).mean()
     env.step(act(y=0.02))  # move arm left: the cube shifts toward the image's right
     assert _red_columns(env.render("wrist")).mean() > before + 3
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_reactive_experts_do_the_task_from_the_current_state(env, task):
+    from rth_client.experts import run_reactive_expert
+
+    wins = sum(run_reactive_expert(env, task, seed) for seed in range(5))
+    assert wins >= 4, f"{task}: the reactive expert succeeded {wins}/5"
+
+
+def test_the_reactive_expert_recovers_from_a_detour(env):
+    from rth_client.experts import expert_action_now
+
+    env.reset("pick the red cube", seed=2)
+    for _ in range(4):  # the wrong way first
+        env.step(act(y=-0.05, z=0.03))
+    for _ in range(80):
+        a = expert_action_now(env)
+        env.step(a)
+        if a[0] >= 0.5:
+            break
+    assert env.success()

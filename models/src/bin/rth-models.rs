@@ -13,6 +13,9 @@ use rth_models::{
 };
 use serde_json::json;
 
+#[path = "rth-models/commands.rs"]
+mod commands;
+
 #[derive(Parser)]
 #[command(
     name = "rth-models",
@@ -60,6 +63,21 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         show: usize,
     },
+    /// Train a checkpoint on rth-dataset/1 directories: both RT-H queries, or
+    /// the flat RT-2 baseline with --flat. Writes OUT/best (ship this), OUT/last,
+    /// OUT/log.jsonl and OUT/curve.png; Ctrl-C stops with a resumable OUT/last.
+    Train(TrainArgs),
+    /// Offline evaluation on held-out datasets: action MSE by motion source,
+    /// motion accuracy, and the forced-motion (contextuality) table.
+    Eval(EvalArgs),
+    /// Draw a run's learning curve (OUT/log.jsonl) as a PNG.
+    Curve {
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "rth")]
+        title: String,
+    },
     /// Parse a motion phrase into the dimensions and signs it names.
     Parse { phrase: String },
     /// Run one step on an image: motion query then action query (sync), or flat.
@@ -81,9 +99,102 @@ enum Command {
     },
 }
 
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Held-out rth-dataset/1 directories (seeds disjoint from training).
+    #[arg(long = "data", required = true)]
+    data: Vec<PathBuf>,
+    /// The RT-H checkpoint.
+    #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
+    checkpoint: PathBuf,
+    /// The flat baseline trained on the same data.
+    #[arg(long)]
+    flat_checkpoint: Option<PathBuf>,
+    /// Score at most this many steps, spread over the episodes.
+    #[arg(long, default_value_t = 2000)]
+    max_steps: usize,
+    /// Steps each forced motion is tried on (0 skips the table).
+    #[arg(long, default_value_t = 200)]
+    forced_steps: usize,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Also score failed episodes' steps.
+    #[arg(long)]
+    include_failed: bool,
+    #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
+    threads: usize,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// rth-dataset/1 directories from `rth-collect` (repeatable).
+    #[arg(long = "data", required = true)]
+    data: Vec<PathBuf>,
+    /// Run directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Train the flat RT-2 baseline (action query from the task alone).
+    #[arg(long)]
+    flat: bool,
+    /// Name written into the checkpoint (default rth-tabletop, or rth-tabletop-flat).
+    #[arg(long)]
+    name: Option<String>,
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    #[arg(long, default_value_t = 6000)]
+    steps: u64,
+    /// Frames per optimizer step (each trains both queries for RT-H).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 300)]
+    warmup: u64,
+    #[arg(long, default_value_t = 0.05)]
+    final_lr_fraction: f64,
+    #[arg(long, default_value_t = 1.0)]
+    max_grad_norm: f64,
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Share of each task's episodes held out for validation.
+    #[arg(long, default_value_t = 0.05)]
+    val_fraction: f64,
+    /// Validation steps scored at each evaluation.
+    #[arg(long, default_value_t = 300)]
+    val_steps: usize,
+    #[arg(long, default_value_t = 250)]
+    eval_every: u64,
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: u64,
+    /// Largest random image shift in pixels (0 turns shifting off).
+    #[arg(long, default_value_t = 3)]
+    max_shift: i32,
+    /// Turn colour jitter off.
+    #[arg(long)]
+    no_color_jitter: bool,
+    /// Also train on failed episodes (only sensible for tiny test datasets).
+    #[arg(long)]
+    include_failed: bool,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
+    threads: usize,
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Train(args) => commands::train(args)?,
+        Command::Eval(args) => commands::eval(args)?,
+        Command::Curve { log, out, title } => {
+            let lines = rth_models::training::read_log(&log)?;
+            rth_models::training::curve::write_curve(&lines, &title, &out)?;
+            eprintln!("wrote {}", out.display());
+        }
         Command::Init {
             out,
             preset,

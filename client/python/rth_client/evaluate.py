@@ -1,0 +1,152 @@
+"""`rth-eval`: closed-loop success rates of the served policy, the way the RT-H
+paper reports them, through a running rth server.
+
+For each task, `--episodes` seeded episodes (seed, seed + 1, ...) run in the
+MuJoCo tabletop with the server's policy in control, in lockstep (each action
+is computed from the frame it is applied to) and as fast as the server answers.
+The policy ends an episode by emitting terminate (honoured) or runs out of
+`--max-steps`; success is the simulator's check at the end. The report has the
+success rate with a 95 % Wilson interval, mean steps of the successful
+episodes, and the p50/p99 step latency seen by the client.
+
+`--operator scripted` adds a simulated operator (`rth_client.operator`) that
+watches each session and corrects it in language through the correction API
+when the policy's motion disagrees with the scripted expert's: the paper's
+"RT-H + human intervention" setting. The report then counts interventions
+(times the operator took over); the JSON also has correction calls and
+corrected steps per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict
+
+import numpy as np
+
+from .client import MODES, RthClient
+from .operator import ScriptedOperator
+from .run import run_episode
+from .sim import TASKS, TabletopEnv
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(task: str, reports, corrections=None) -> dict:
+    wins = [r for r in reports if r.success]
+    lo, hi = wilson_interval(len(wins), len(reports))
+    ms = [m for r in reports for m in r.client_ms]
+    return {
+        "task": task,
+        "episodes": len(reports),
+        "successes": len(wins),
+        "success_rate": len(wins) / len(reports) if reports else 0.0,
+        "wilson95": [lo, hi],
+        "mean_steps_to_success": float(np.mean([r.steps for r in wins])) if wins else None,
+        "terminated": sum(r.terminated for r in reports),
+        "latency_p50_ms": float(np.percentile(ms, 50)) if ms else None,
+        "latency_p99_ms": float(np.percentile(ms, 99)) if ms else None,
+        "steps": len(ms),
+        "interventions_per_episode": float(np.mean(corrections)) if corrections else None,
+    }
+
+
+def markdown(label: str, rows: list[dict]) -> str:
+    corrected = any(r["interventions_per_episode"] is not None for r in rows)
+    extra = " interventions per episode |" if corrected else ""
+    lines = [
+        f"| {label}: task | success | 95 % Wilson | mean steps to success | terminated | p50 ms | p99 ms |{extra}",
+        "|---|---:|---|---:|---:|---:|---:|" + ("---:|" if corrected else ""),
+    ]
+    for r in rows:
+        steps = f"{r['mean_steps_to_success']:.1f}" if r["mean_steps_to_success"] is not None else "–"
+        line = (
+            f"| {r['task']} | {r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f} %) |"
+            f" {100 * r['wilson95'][0]:.0f}–{100 * r['wilson95'][1]:.0f} % | {steps} | {r['terminated']} |"
+            f" {r['latency_p50_ms']:.1f} | {r['latency_p99_ms']:.1f} |"
+        )
+        if corrected:
+            line += f" {r['interventions_per_episode']:.1f} |"
+        lines.append(line)
+    total = sum(r["successes"] for r in rows)
+    n = sum(r["episodes"] for r in rows)
+    mean = float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0
+    lines.append(f"| **mean over tasks** | {total}/{n} ({100 * mean:.0f} %) | | | | | |" + (" |" if corrected else ""))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Closed-loop success rates of the served policy on the simulator's tasks.")
+    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
+    ap.add_argument("--token", help="bearer token, if the server requires one")
+    ap.add_argument("--mode", default="async", choices=sorted(MODES))
+    ap.add_argument("--task", action="append", dest="tasks", choices=sorted(TASKS), help="a task (repeatable); default: all five")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
+    ap.add_argument("--max-steps", type=int, default=80)
+    ap.add_argument("--operator", choices=["none", "scripted"], default="none", help="scripted: correct the policy in language when it disagrees with the expert")
+    ap.add_argument("--patience", type=int, default=2, help="scripted operator: disagreeing steps in a row before it corrects")
+    ap.add_argument("--expire-steps", type=int, default=3, help="scripted operator: each correction expires after this many steps")
+    ap.add_argument("--label", help="name of this run in the table (default: the checkpoint and mode)")
+    ap.add_argument("--json", help="write the summary and every episode here")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.max_steps < 1:
+        ap.error("--episodes and --max-steps must be at least 1")
+
+    client = RthClient(args.server, token=args.token)
+    info = client.model_info()
+    label = args.label or f"{info.name} ({args.mode}{', scripted corrections' if args.operator == 'scripted' else ''})"
+    if not info.trained:
+        print(f"note: checkpoint {info.name} is UNTRAINED; expect every episode to fail", file=sys.stderr)
+    env = TabletopEnv(image_size=info.image_size)
+    rows, episodes = [], []
+    started = time.perf_counter()
+    for task in args.tasks or list(TASKS):
+        reports, corrections = [], []
+        for k in range(args.episodes):
+            session = f"rth-eval-{args.mode}"
+            operator = ScriptedOperator(client, session, args.patience, args.expire_steps) if args.operator == "scripted" else None
+            on_step = (lambda frame, result, op=operator: op.review(env, result.step_index)) if operator else None
+            try:
+                r = run_episode(
+                    client, env, task, args.seed + k, session, f"eval-{TASKS[task]}-{args.seed + k}-{time.time_ns()}",
+                    mode=args.mode, max_steps=args.max_steps, hz=0.0, overlap=False, honor_terminate=True, on_step=on_step,
+                )
+            finally:
+                if operator:
+                    operator.close()
+                    client.clear_correction(session)
+            reports.append(r)
+            episode = asdict(r)
+            if operator:
+                corrections.append(operator.interventions)
+                episode.update(interventions=operator.interventions, corrections=operator.corrections, corrected_steps=operator.corrected_steps)
+            episodes.append(episode)
+        row = summarize(task, reports, corrections if args.operator == "scripted" else None)
+        rows.append(row)
+        print(f"{task!r}: {row['successes']}/{row['episodes']} succeeded ({time.perf_counter() - started:.0f} s so far)", flush=True)
+    env.close()
+    client.close()
+    print()
+    print(markdown(label, rows))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"label": label, "checkpoint": info.name, "trained": info.trained, "mode": args.mode, "seed": args.seed, "summary": rows, "episodes": episodes}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+"""Closed-loop evaluation (`rth-eval`) and the scripted operator against the real server."""
+
+import json
+
+import pytest
+
+from rth_client.evaluate import main, wilson_interval
+from rth_client.operator import ScriptedOperator
+from rth_client.run import run_episode
+from rth_client.sim import TabletopEnv
+from rth_client.stubs import load
+
+pb, _ = load()
+
+
+def test_wilson_interval_matches_known_values():
+    lo, hi = wilson_interval(5, 10)
+    assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
+    lo, hi = wilson_interval(50, 50)
+    assert abs(lo - 0.9287) < 1e-3 and hi == 1.0
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_rth_eval_writes_a_report(server, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    code = main(["--server", server.target, "--episodes", "2", "--task", "pick the red cube", "--max-steps", "4", "--json", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    (row,) = report["summary"]
+    assert row["task"] == "pick the red cube" and row["episodes"] == 2
+    assert row["successes"] == sum(e["success"] for e in report["episodes"])
+    assert all(e["steps"] <= 4 for e in report["episodes"])
+    assert row["latency_p50_ms"] <= row["latency_p99_ms"]
+    assert report["trained"] is True
+    assert "| pick the red cube |" in capsys.readouterr().out
+
+
+def test_the_scripted_operator_corrects_through_the_real_api(server):
+    """Every correction the operator sends is the session's active correction right after it."""
+    session = "py-operator"
+    env = TabletopEnv()
+    operator = ScriptedOperator(server, session, patience=1, expire_steps=3)
+    seen = []
+
+    def check(frame, result):
+        sent = operator.review(env, result.step_index)
+        info = server.stub.GetSession(pb.GetSessionRequest(session_id=session))
+        if sent is not None:
+            assert info.correction.active and info.correction.motion == sent
+        seen.append((sent, info.correction.active))
+
+    try:
+        run_episode(server, env, "place the red cube on the plate", 1, session, "op-ep", max_steps=6, overlap=False, honor_terminate=False, on_step=check)
+    finally:
+        operator.close()
+        env.close()
+    assert len(seen) == 6
+    assert operator.corrections == sum(s is not None for s, _ in seen)
+    assert operator.interventions <= operator.corrections
+
+
+def test_operator_arguments_are_checked(server):
+    with pytest.raises(ValueError, match="patience"):
+        ScriptedOperator(server, "x", patience=0)

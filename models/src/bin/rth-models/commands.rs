@@ -1,0 +1,282 @@
+//! The `train` and `eval` subcommands: argument plumbing, the progress bar,
+//! Ctrl-C, and the printed tables.
+
+use std::collections::BTreeSet;
+use std::io::IsTerminal;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow, OfflineReport};
+use rth_models::threads::model_thread_pool;
+use rth_models::training::examples::{Augmentation, Examples};
+use rth_models::training::{curve::write_curve, read_log, train as run_training};
+use rth_models::training::{Progress, TrainOptions, LOG_FILE};
+use rth_models::{load_policy_dir, Policy};
+use serde_json::json;
+
+use super::{EvalArgs, TrainArgs};
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let pool = model_thread_pool(args.threads)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                eprintln!("\nsecond Ctrl-C: exiting without saving");
+                std::process::exit(130);
+            }
+            eprintln!("\nCtrl-C: saving a resumable checkpoint after this step");
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let name = args.name.clone().unwrap_or_else(|| {
+        if args.flat {
+            "rth-tabletop-flat".into()
+        } else {
+            "rth-tabletop".into()
+        }
+    });
+    let opts = TrainOptions {
+        datasets: args.data.clone(),
+        out: args.out.clone(),
+        name: name.clone(),
+        preset: args.preset.clone(),
+        flat: args.flat,
+        steps: args.steps,
+        batch_frames: args.batch,
+        peak_lr: args.lr,
+        warmup_steps: args.warmup,
+        final_lr_fraction: args.final_lr_fraction,
+        max_grad_norm: args.max_grad_norm,
+        weight_decay: args.weight_decay,
+        seed: args.seed,
+        val_fraction: args.val_fraction,
+        val_steps: args.val_steps,
+        eval_every: args.eval_every,
+        checkpoint_every: args.checkpoint_every,
+        augmentation: Augmentation {
+            max_shift: args.max_shift,
+            ..if args.no_color_jitter {
+                Augmentation::NONE
+            } else {
+                Augmentation::default()
+            }
+        },
+        include_failed: args.include_failed,
+        resume: args.resume,
+        command: std::env::args()
+            .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
+            .collect::<Vec<_>>()
+            .join(" "),
+    };
+    let bar = ProgressBar::new(args.steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}  eta {eta}",
+        )
+        .expect("template parses"),
+    );
+    // Without a terminal the bar draws nothing, so progress goes out as lines.
+    let plain = !std::io::stderr().is_terminal();
+    let say = |line: String| {
+        if plain {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
+    };
+    let mut best = f64::INFINITY;
+    let outcome = pool.install(|| {
+        run_training(opts, &stop, |p| match p {
+            Progress::Loading { steps } => say(format!("loading: {steps} steps")),
+            Progress::Started {
+                total_steps,
+                from_step,
+                train,
+                val,
+            } => {
+                bar.set_length(total_steps);
+                bar.set_position(from_step);
+                bar.reset_eta();
+                say(format!(
+                    "{name}: {train} training steps, {val} validation steps; optimizer steps {from_step}..{total_steps}"
+                ));
+            }
+            Progress::Step(line) => {
+                if let Some(mse) = line.val_action_mse {
+                    best = best.min(mse);
+                    say(format!(
+                        "step {}: loss {:.4}, validation action MSE {mse:.5} (best {best:.5})",
+                        line.step, line.loss
+                    ));
+                }
+                let status = format!(
+                    "loss {:.4} (action {:.4}{}) lr {:.1e} {:.1} ex/s",
+                    line.loss,
+                    line.action_loss,
+                    line.motion_loss
+                        .map(|m| format!(", motion {m:.4}"))
+                        .unwrap_or_default(),
+                    line.lr,
+                    line.examples_per_sec
+                );
+                if plain && line.step % 50 == 0 {
+                    let left = (bar.length().unwrap_or(line.step) - line.step) as f64
+                        / line.examples_per_sec.max(1e-9)
+                        * args.batch as f64;
+                    eprintln!(
+                        "step {}/{}: {status}, eta {:.0} min",
+                        line.step,
+                        bar.length().unwrap_or(0),
+                        left / 60.0
+                    );
+                }
+                bar.set_position(line.step);
+                bar.set_message(status);
+            }
+            Progress::Saved { dir, best: true } => say(format!("  new best -> {}", dir.display())),
+            Progress::Saved { .. } => {}
+        })
+    })?;
+    bar.finish();
+    let log = args.out.join(LOG_FILE);
+    let curve = args.out.join("curve.png");
+    write_curve(&read_log(&log)?, &name, &curve)?;
+    if outcome.interrupted {
+        eprintln!(
+            "stopped at step {}; `--resume` with the same arguments continues from {}",
+            outcome.last_step,
+            args.out.join("last").display()
+        );
+    }
+    eprintln!(
+        "best validation action MSE {:.5} at step {} -> {}; curve {}",
+        outcome.best_val_action_mse,
+        outcome.best_step,
+        outcome.best_dir.display(),
+        curve.display()
+    );
+    Ok(())
+}
+
+fn load(dir: &Path) -> Result<Policy> {
+    load_policy_dir(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))
+}
+
+fn spread(n: usize, limit: usize) -> Vec<usize> {
+    if n <= limit {
+        return (0..n).collect();
+    }
+    (0..limit).map(|k| k * n / limit).collect()
+}
+
+pub fn eval(args: EvalArgs) -> Result<()> {
+    let EvalArgs {
+        data,
+        checkpoint,
+        flat_checkpoint,
+        max_steps,
+        forced_steps,
+        json: json_out,
+        include_failed,
+        threads,
+    } = args;
+    let pool = model_thread_pool(threads)?;
+    let rth = load(&checkpoint)?;
+    let flat = flat_checkpoint.as_deref().map(load).transpose()?;
+    let examples = Examples::load(&data, &rth, include_failed, |_| {})?;
+    let idx = spread(examples.all.len(), max_steps);
+    eprintln!(
+        "scoring {} of {} held-out steps ({} episodes)",
+        idx.len(),
+        examples.all.len(),
+        examples.episodes.len()
+    );
+    let (report, forced) = pool.install(|| -> Result<(OfflineReport, Vec<ForcedRow>)> {
+        let report = offline_report(&rth, flat.as_ref(), &examples, &idx)?;
+        let forced = if forced_steps > 0 {
+            let seen: BTreeSet<String> = training_motions(&rth);
+            let fidx = spread(examples.all.len(), forced_steps);
+            forced_motions(&rth, &examples, &fidx, &basic_motions(&rth), &seen)?
+        } else {
+            vec![]
+        };
+        Ok((report, forced))
+    })?;
+    print_report(&rth, &report, &forced);
+    if let Some(path) = json_out.as_deref() {
+        let doc = json!({
+            "checkpoint": rth.config.name,
+            "flat_checkpoint": flat.as_ref().map(|f| f.config.name.clone()),
+            "data": data,
+            "offline": report,
+            "forced_motions": forced,
+            "action_names": rth.actions.space().names(),
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Motions that occur in the checkpoint's training data, from its record.
+fn training_motions(policy: &Policy) -> BTreeSet<String> {
+    let Some(run) = &policy.config.training_run else {
+        return BTreeSet::new();
+    };
+    let mut seen = BTreeSet::new();
+    for d in &run.datasets {
+        if let Ok(ds) = rth_models::Dataset::open(&d.path) {
+            if let Ok(summary) = ds.validate() {
+                seen.extend(summary.motions.into_keys());
+            }
+        }
+    }
+    seen
+}
+
+fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
+    println!(
+        "Offline evaluation on {} held-out steps from {} episodes (normalized action MSE, lower is better)\n",
+        report.steps, report.episodes
+    );
+    println!("| model | motion given to the action query | action MSE |\n|---|---|---:|");
+    for row in &report.rows {
+        println!("| {} | {} | {:.5} |", row.model, row.motion, row.mse);
+    }
+    println!(
+        "\nMotion query (frame t → motion of step t+1): exact phrase {:.1} %, leading dimension and sign {:.1} %",
+        100.0 * report.motion_accuracy.exact,
+        100.0 * report.motion_accuracy.dominant
+    );
+    if forced.is_empty() {
+        return;
+    }
+    let names = policy.actions.space().names();
+    println!("\nForced motions: mean ± std of each action dimension, and agreement of the action's leading dimension and sign with the motion\n");
+    println!(
+        "| motion | in training data | {} | agreement |",
+        names.join(" | ")
+    );
+    println!("|---|---|{}---:|", "---:|".repeat(names.len()));
+    for row in forced {
+        let cells: Vec<String> = row
+            .mean
+            .iter()
+            .zip(&row.std)
+            .map(|(m, s)| format!("{m:.3} ± {s:.3}"))
+            .collect();
+        println!(
+            "| {} | {} | {} | {:.0} % |",
+            row.motion,
+            if row.in_training_data { "yes" } else { "no" },
+            cells.join(" | "),
+            100.0 * row.agreement
+        );
+    }
+}

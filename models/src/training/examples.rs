@@ -1,0 +1,393 @@
+//! Training examples from `rth-dataset/1` directories, held in memory: one
+//! [`Example`] per step with its frame as RGB8, its tokenized prompts and
+//! targets for both RT-H queries, split into train and validation by episode.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use image::imageops::FilterType;
+use rand::{rngs::StdRng, seq::SliceRandom, Rng, SeedableRng};
+
+use crate::config::{ImageNormalization, TrainingData};
+use crate::dataset::Dataset;
+use crate::error::{ModelError, Result};
+use crate::policy::Policy;
+
+/// One step of a demonstration, ready to train both queries on.
+#[derive(Debug, Clone)]
+pub struct Example {
+    /// Index into [`Examples::episodes`].
+    pub episode: usize,
+    pub frame_index: usize,
+    pub task: String,
+    /// `image_size`² RGB8 pixels, row-major.
+    pub pixels: Vec<u8>,
+    pub action: Vec<f32>,
+    /// The labeled motion of this step's own action (the action query's condition).
+    pub motion: String,
+    /// The labeled motion of the next step (the motion query's target: RT-H's
+    /// motion query predicts one step ahead, which asynchronous querying uses).
+    /// The last step of an episode has no next step and keeps its own motion.
+    pub next_motion: String,
+    /// Action-bin tokens of `action`, one per dimension.
+    pub action_tokens: Vec<u32>,
+    /// Word tokens of `next_motion`, then `<eos>`.
+    pub next_motion_tokens: Vec<u32>,
+    pub motion_prompt: Vec<u32>,
+    pub action_prompt: Vec<u32>,
+    pub flat_prompt: Vec<u32>,
+}
+
+#[derive(Debug, Clone)]
+pub struct EpisodeInfo {
+    pub dataset: usize,
+    pub task: String,
+    pub seed: i64,
+    /// Indices of its steps in [`Examples::all`], in frame order.
+    pub steps: Vec<usize>,
+}
+
+/// Every step of the successful episodes of some datasets.
+pub struct Examples {
+    pub all: Vec<Example>,
+    pub episodes: Vec<EpisodeInfo>,
+    pub sources: Vec<TrainingData>,
+    pub image_size: usize,
+}
+
+impl Examples {
+    /// Reads the datasets' successful episodes (failed demonstrations teach
+    /// failure) and tokenizes them with `policy`'s tokenizer, prompts and
+    /// action tokenizer. Labels come from the datasets (the Rust labeler).
+    /// `include_failed` keeps failed episodes too (for tiny test datasets).
+    pub fn load(
+        dirs: &[PathBuf],
+        policy: &Policy,
+        include_failed: bool,
+        mut progress: impl FnMut(usize),
+    ) -> Result<Self> {
+        let size = policy.config.architecture.image_size;
+        let mut out = Examples {
+            all: vec![],
+            episodes: vec![],
+            sources: vec![],
+            image_size: size,
+        };
+        let mut prompt_cache: HashMap<(String, String), Vec<u32>> = HashMap::new();
+        for (d, dir) in dirs.iter().enumerate() {
+            let dataset = Dataset::open(dir)?;
+            if dataset.info.action_names != policy.actions.space().names() {
+                return Err(dataset_error(
+                    dir,
+                    format!(
+                        "action_names {:?} are not the checkpoint's action space {:?}",
+                        dataset.info.action_names,
+                        policy.actions.space().names()
+                    ),
+                ));
+            }
+            let good: HashMap<u64, &crate::dataset::EpisodeMeta> = dataset
+                .episodes
+                .iter()
+                .filter(|e| e.success || include_failed)
+                .map(|e| (e.episode_index, e))
+                .collect();
+            let mut by_episode: HashMap<u64, usize> = HashMap::new();
+            let mut seeds: Vec<i64> = vec![];
+            let first = out.all.len();
+            for chunk in 0..dataset.info.chunks.len() {
+                for step in dataset.chunk_steps(chunk)? {
+                    let Some(meta) = good.get(&step.episode_index) else {
+                        continue;
+                    };
+                    let episode = *by_episode.entry(step.episode_index).or_insert_with(|| {
+                        seeds.push(meta.seed);
+                        out.episodes.push(EpisodeInfo {
+                            dataset: d,
+                            task: meta.task.clone(),
+                            seed: meta.seed,
+                            steps: vec![],
+                        });
+                        out.episodes.len() - 1
+                    });
+                    let img = step.decode_image()?;
+                    let img = if img.width() as usize == size && img.height() as usize == size {
+                        img
+                    } else {
+                        image::imageops::resize(
+                            &img,
+                            size as u32,
+                            size as u32,
+                            FilterType::Triangle,
+                        )
+                    };
+                    let bins = policy.actions.tokenize(&step.action)?;
+                    let key = (step.task.clone(), step.motion.clone());
+                    let action_prompt = match prompt_cache.get(&key) {
+                        Some(p) => p.clone(),
+                        None => {
+                            let p = policy.action_prompt(&step.task, &step.motion)?;
+                            prompt_cache.insert(key, p.clone());
+                            p
+                        }
+                    };
+                    out.episodes[episode].steps.push(out.all.len());
+                    out.all.push(Example {
+                        episode,
+                        frame_index: step.frame_index as usize,
+                        motion_prompt: policy.motion_prompt(&step.task)?,
+                        flat_prompt: policy.flat_prompt(&step.task)?,
+                        action_prompt,
+                        task: step.task,
+                        pixels: img.into_raw(),
+                        action_tokens: bins
+                            .iter()
+                            .map(|b| policy.tokenizer.action_base + b)
+                            .collect(),
+                        action: step.action,
+                        motion: step.motion.clone(),
+                        next_motion: step.motion,
+                        next_motion_tokens: vec![],
+                    });
+                    progress(out.all.len());
+                }
+            }
+            seeds.sort_unstable();
+            out.sources.push(TrainingData {
+                path: dir.display().to_string(),
+                episodes: by_episode.len(),
+                frames: out.all.len() - first,
+                seeds: match (seeds.first(), seeds.last()) {
+                    (Some(a), Some(b)) => format!("{a}..={b}"),
+                    _ => "none".into(),
+                },
+            });
+        }
+        if out.all.is_empty() {
+            return Err(ModelError::Dataset {
+                path: dirs.first().cloned().unwrap_or_default(),
+                reason: "no steps of successful episodes to train on".into(),
+            });
+        }
+        out.link_next_motions(policy)?;
+        Ok(out)
+    }
+
+    fn link_next_motions(&mut self, policy: &Policy) -> Result<()> {
+        for ep in &mut self.episodes {
+            ep.steps.sort_by_key(|&i| self.all[i].frame_index);
+        }
+        for ep in &self.episodes {
+            for (k, &i) in ep.steps.iter().enumerate() {
+                let next = ep.steps.get(k + 1).copied().unwrap_or(i);
+                self.all[i].next_motion = self.all[next].motion.clone();
+            }
+        }
+        for ex in &mut self.all {
+            let mut tokens = policy.tokenizer.encode(&ex.next_motion)?;
+            if tokens.len() > policy.config.max_motion_tokens {
+                return Err(ModelError::InvalidPrompt(format!(
+                    "motion {:?} has {} tokens, the checkpoint allows {}",
+                    ex.next_motion,
+                    tokens.len(),
+                    policy.config.max_motion_tokens
+                )));
+            }
+            tokens.push(policy.tokenizer.eos);
+            ex.next_motion_tokens = tokens;
+        }
+        Ok(())
+    }
+
+    /// Splits episodes into (train, validation) step indices: a seeded shuffle
+    /// of each task's episodes, `val_fraction` of them (at least one per task
+    /// with two or more episodes) held out.
+    pub fn split(&self, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+        let mut by_task: std::collections::BTreeMap<&str, Vec<usize>> = Default::default();
+        for (i, ep) in self.episodes.iter().enumerate() {
+            by_task.entry(ep.task.as_str()).or_default().push(i);
+        }
+        let mut rng = StdRng::seed_from_u64(seed ^ SPLIT_SALT);
+        let (mut train, mut val) = (vec![], vec![]);
+        for episodes in by_task.values_mut() {
+            episodes.shuffle(&mut rng);
+            let n_val = if episodes.len() < 2 {
+                0
+            } else {
+                ((episodes.len() as f64 * val_fraction).round() as usize).max(1)
+            };
+            for (k, &e) in episodes.iter().enumerate() {
+                let target = if k < n_val { &mut val } else { &mut train };
+                target.extend(&self.episodes[e].steps);
+            }
+        }
+        if val.is_empty() && self.episodes.len() >= 2 {
+            // Every task has a single episode: hold out the last one.
+            let last = &self.episodes[self.episodes.len() - 1].steps;
+            train.retain(|i| !last.contains(i));
+            val.extend(last);
+        }
+        train.sort_unstable();
+        val.sort_unstable();
+        (train, val)
+    }
+}
+
+/// Keeps the split's shuffle apart from other uses of the run's seed.
+const SPLIT_SALT: u64 = 0x5eed_5911;
+
+fn dataset_error(dir: &Path, reason: String) -> ModelError {
+    ModelError::Dataset {
+        path: dir.to_path_buf(),
+        reason,
+    }
+}
+
+/// Image augmentation that suits a fixed camera: a small random shift (edge
+/// pixels repeat) and colour jitter (brightness, contrast, per-channel gain).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Augmentation {
+    pub max_shift: i32,
+    pub brightness: f32,
+    pub contrast: f32,
+    pub channel_gain: f32,
+}
+
+impl Augmentation {
+    pub const NONE: Augmentation = Augmentation {
+        max_shift: 0,
+        brightness: 0.0,
+        contrast: 0.0,
+        channel_gain: 0.0,
+    };
+}
+
+impl Default for Augmentation {
+    fn default() -> Self {
+        Self {
+            max_shift: 3,
+            brightness: 0.1,
+            contrast: 0.1,
+            channel_gain: 0.05,
+        }
+    }
+}
+
+/// Normalized `[3, S, S]` pixels of an RGB8 frame, augmented with `rng`.
+pub fn frame_pixels(
+    pixels: &[u8],
+    size: usize,
+    norm: &ImageNormalization,
+    aug: &Augmentation,
+    rng: &mut StdRng,
+    device: &Device,
+) -> Result<Tensor> {
+    let mut jitter = |range: f32| {
+        if range > 0.0 {
+            rng.random_range(-range..=range)
+        } else {
+            0.0
+        }
+    };
+    let brightness = jitter(aug.brightness);
+    let contrast = 1.0 + jitter(aug.contrast);
+    let gains = [
+        1.0 + jitter(aug.channel_gain),
+        1.0 + jitter(aug.channel_gain),
+        1.0 + jitter(aug.channel_gain),
+    ];
+    let (dx, dy) = if aug.max_shift > 0 {
+        (
+            rng.random_range(-aug.max_shift..=aug.max_shift),
+            rng.random_range(-aug.max_shift..=aug.max_shift),
+        )
+    } else {
+        (0, 0)
+    };
+    let plane = size * size;
+    let last = size as i32 - 1;
+    let mut chw = vec![0f32; 3 * plane];
+    for y in 0..size {
+        let sy = (y as i32 + dy).clamp(0, last) as usize;
+        for x in 0..size {
+            let sx = (x as i32 + dx).clamp(0, last) as usize;
+            let src = 3 * (sy * size + sx);
+            for c in 0..3 {
+                let p = pixels[src + c] as f32 / 255.0;
+                let p = ((p - 0.5) * contrast + 0.5 + brightness) * gains[c];
+                chw[c * plane + y * size + x] = (p.clamp(0.0, 1.0) - norm.mean[c]) / norm.std[c];
+            }
+        }
+    }
+    Ok(Tensor::from_vec(chw, (3, size, size), device)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_augmentation_matches_the_serving_preprocessing() {
+        let size = 8;
+        let pixels: Vec<u8> = (0..size * size * 3).map(|i| (i * 7 % 256) as u8).collect();
+        let norm = ImageNormalization::default();
+        let mut rng = StdRng::seed_from_u64(0);
+        let ours = frame_pixels(
+            &pixels,
+            size,
+            &norm,
+            &Augmentation::NONE,
+            &mut rng,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let img = image::RgbImage::from_raw(size as u32, size as u32, pixels.clone()).unwrap();
+        let mut png = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut png, image::ImageFormat::Png).unwrap();
+        let served = crate::image_input::frame_to_tensor(
+            crate::Frame::Encoded(png.get_ref()),
+            size,
+            &norm,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let diff = (ours - served)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-6, "{diff}");
+    }
+
+    #[test]
+    fn shifts_stay_within_the_limit_and_repeat_edges() {
+        let size = 6;
+        // A frame whose red channel is the column index.
+        let pixels: Vec<u8> = (0..size * size)
+            .flat_map(|i| [(i % size) as u8, 0, 0])
+            .collect();
+        let norm = ImageNormalization {
+            mean: [0.0; 3],
+            std: [1.0 / 255.0; 3],
+        };
+        let aug = Augmentation {
+            max_shift: 2,
+            ..Augmentation::NONE
+        };
+        for seed in 0..20 {
+            let mut rng = StdRng::seed_from_u64(seed);
+            let t = frame_pixels(&pixels, size, &norm, &aug, &mut rng, &Device::Cpu).unwrap();
+            let row: Vec<f32> = t.get(0).unwrap().get(0).unwrap().to_vec1().unwrap();
+            let shift = row[2].round() as i32 - 2;
+            assert!(shift.abs() <= 2, "{row:?}");
+            for (x, v) in row.iter().enumerate() {
+                let want = (x as i32 + shift).clamp(0, size as i32 - 1) as f32;
+                assert!((v - want).abs() < 1e-3, "{row:?}");
+            }
+        }
+    }
+}

@@ -1,0 +1,669 @@
+//! Training on demonstrations (`rth-models train`): the served model, in
+//! candle, with differentiable kernels.
+//!
+//! Each optimizer step takes a batch of frames, encodes each frame's image once
+//! and trains both RT-H queries on it at equal rates: the motion query on the
+//! labeled motion of the *next* step (asynchronous querying uses it one step
+//! later), the action query on the action given the step's own labeled motion.
+//! `flat` trains the RT-2 baseline instead: the action query from the task alone.
+//!
+//! A run directory holds `best/` (the checkpoint with the best validation
+//! action MSE, which is the one to ship), `last/` (the latest, with optimizer
+//! state, for `--resume`), `log.jsonl` and `curve.png`.
+
+pub mod curve;
+pub mod examples;
+pub mod optim;
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{
+    fresh_config, load_with_kernels, seeded_weights, write_checkpoint, CheckpointFiles, InitOptions,
+};
+use crate::config::{CheckpointConfig, TrainingRun};
+use crate::error::{ModelError, Result};
+use crate::eval::{answer, normalized_mse, MotionSource};
+use crate::model::{BatchLimits, PrefillItem, RthModel};
+use crate::nn::Kernels;
+use crate::policy::Policy;
+use crate::vocab::PolicyTokenizer;
+use crate::ActionSpace;
+use examples::{frame_pixels, Augmentation, Examples};
+use optim::{clip_scale, learning_rate, AdamW, AdamWConfig};
+
+pub const BEST_DIR: &str = "best";
+pub const LAST_DIR: &str = "last";
+pub const LOG_FILE: &str = "log.jsonl";
+const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+const STATE_FILE: &str = "state.json";
+
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub datasets: Vec<PathBuf>,
+    pub out: PathBuf,
+    /// Name written into the checkpoints' config.
+    pub name: String,
+    pub preset: String,
+    pub flat: bool,
+    pub steps: u64,
+    pub batch_frames: usize,
+    pub peak_lr: f64,
+    pub warmup_steps: u64,
+    /// The learning rate decays to this fraction of the peak.
+    pub final_lr_fraction: f64,
+    pub max_grad_norm: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+    pub val_fraction: f64,
+    /// Validation steps scored each evaluation (spread over the held-out episodes).
+    pub val_steps: usize,
+    pub eval_every: u64,
+    pub checkpoint_every: u64,
+    pub augmentation: Augmentation,
+    /// Train on failed episodes too (only for tiny test datasets).
+    pub include_failed: bool,
+    pub resume: bool,
+    /// The command line, recorded in the checkpoint's config.
+    pub command: String,
+}
+
+/// What the loop reports after each optimizer step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LogLine {
+    pub step: u64,
+    pub loss: f64,
+    pub action_loss: f64,
+    /// Absent for the flat baseline.
+    pub motion_loss: Option<f64>,
+    pub lr: f64,
+    pub grad_norm: f64,
+    pub examples_per_sec: f64,
+    /// Set on evaluation steps: normalized action MSE on validation steps.
+    pub val_action_mse: Option<f64>,
+    pub elapsed_secs: f64,
+}
+
+/// Where a run stands, kept beside `last/` so `--resume` can go on.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunState {
+    step: u64,
+    best_step: u64,
+    best_val_action_mse: f64,
+    elapsed_secs: f64,
+}
+
+/// Progress events for a bar or a log.
+pub enum Progress<'a> {
+    Loading {
+        steps: usize,
+    },
+    Started {
+        total_steps: u64,
+        from_step: u64,
+        train: usize,
+        val: usize,
+    },
+    Step(&'a LogLine),
+    Saved {
+        dir: &'a Path,
+        best: bool,
+    },
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    pub best_dir: PathBuf,
+    pub best_step: u64,
+    pub best_val_action_mse: f64,
+    pub last_step: u64,
+    pub interrupted: bool,
+}
+
+struct Trainer {
+    opts: TrainOptions,
+    config: CheckpointConfig,
+    tokenizer_json: String,
+    varmap: VarMap,
+    train_model: RthModel,
+    /// The same variables behind fused kernels, for validation decoding.
+    policy: Policy,
+    optimizer: AdamW,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
+    move |source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl Trainer {
+    fn new(
+        opts: TrainOptions,
+        weights: HashMap<String, Tensor>,
+        config: CheckpointConfig,
+        tokenizer_json: String,
+    ) -> Result<Self> {
+        let varmap = VarMap::new();
+        {
+            let mut data = varmap.data().lock().expect("not poisoned");
+            for (name, t) in weights {
+                data.insert(name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+            }
+        }
+        let device = Device::Cpu;
+        let arch = &config.architecture;
+        let mut train_model = RthModel::new(
+            arch,
+            VarBuilder::from_varmap(&varmap, DType::F32, &device),
+            Kernels::Differentiable,
+        )?;
+        train_model.set_batch_limits(BatchLimits {
+            encode_frames: opts.batch_frames.max(1),
+            prefill_queries: 2 * opts.batch_frames.max(1),
+        })?;
+        let serve_model = RthModel::new(
+            arch,
+            VarBuilder::from_varmap(&varmap, DType::F32, &device),
+            Kernels::Fused,
+        )?;
+        let tokenizer =
+            PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), config.action_space.bins)?;
+        let policy = Policy::new(config.clone(), tokenizer, serve_model)?;
+        let vars: HashMap<String, Var> = varmap.data().lock().expect("not poisoned").clone();
+        let optimizer = AdamW::new(
+            &vars,
+            AdamWConfig {
+                weight_decay: opts.weight_decay,
+                ..Default::default()
+            },
+        )?;
+        Ok(Self {
+            opts,
+            config,
+            tokenizer_json,
+            varmap,
+            train_model,
+            policy,
+            optimizer,
+        })
+    }
+
+    fn weights(&self) -> HashMap<String, Tensor> {
+        self.varmap
+            .data()
+            .lock()
+            .expect("not poisoned")
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
+    }
+
+    /// The loss of one batch: mean cross-entropy of the action tokens, plus
+    /// that of the next-motion tokens (RT-H only). Returns (total, action, motion).
+    fn batch_loss(
+        &self,
+        examples: &Examples,
+        batch: &[usize],
+        rng: &mut StdRng,
+    ) -> Result<(Tensor, f64, Option<f64>)> {
+        let model = &self.train_model;
+        let device = model.device().clone();
+        let pixels = batch
+            .iter()
+            .map(|&i| {
+                frame_pixels(
+                    &examples.all[i].pixels,
+                    examples.image_size,
+                    &self.config.image,
+                    &self.opts.augmentation,
+                    rng,
+                    &device,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let images = model.encode_images(&Tensor::stack(&pixels, 0)?)?;
+        let mut items: Vec<PrefillItem> = batch
+            .iter()
+            .zip(&images)
+            .map(|(&i, image)| PrefillItem {
+                image,
+                prompt: if self.opts.flat {
+                    &examples.all[i].flat_prompt
+                } else {
+                    &examples.all[i].action_prompt
+                },
+            })
+            .collect();
+        if !self.opts.flat {
+            items.extend(batch.iter().zip(&images).map(|(&i, image)| PrefillItem {
+                image,
+                prompt: &examples.all[i].motion_prompt,
+            }));
+        }
+        let prefilled: Vec<_> = model.prefill(&items)?.into_iter().map(Arc::new).collect();
+        let b = batch.len();
+        let bos = self.policy.tokenizer.bos;
+        let action_targets: Vec<&[u32]> = batch
+            .iter()
+            .map(|&i| examples.all[i].action_tokens.as_slice())
+            .collect();
+        let action_loss = self.sequence_loss(&prefilled[..b], &action_targets, bos, &device)?;
+        if self.opts.flat {
+            let a = action_loss.to_scalar::<f32>()? as f64;
+            return Ok((action_loss, a, None));
+        }
+        let motion_targets: Vec<&[u32]> = batch
+            .iter()
+            .map(|&i| examples.all[i].next_motion_tokens.as_slice())
+            .collect();
+        let motion_loss = self.sequence_loss(&prefilled[b..], &motion_targets, bos, &device)?;
+        let (a, m) = (
+            action_loss.to_scalar::<f32>()? as f64,
+            motion_loss.to_scalar::<f32>()? as f64,
+        );
+        Ok(((action_loss + motion_loss)?, a, Some(m)))
+    }
+
+    /// Teacher-forced mean cross-entropy of `targets` (padded to the longest, padding masked).
+    fn sequence_loss(
+        &self,
+        queries: &[Arc<crate::model::PrefilledQuery>],
+        targets: &[&[u32]],
+        bos: u32,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let b = targets.len();
+        let t = targets.iter().map(|s| s.len()).max().unwrap_or(1);
+        let pad = self.policy.tokenizer.pad;
+        let mut inputs = Vec::with_capacity(b * t);
+        let mut outputs = Vec::with_capacity(b * t);
+        let mut mask = Vec::with_capacity(b * t);
+        for seq in targets {
+            for j in 0..t {
+                inputs.push(if j == 0 {
+                    bos
+                } else {
+                    *seq.get(j - 1).unwrap_or(&pad)
+                });
+                outputs.push(*seq.get(j).unwrap_or(&pad));
+                mask.push(if j < seq.len() { 1f32 } else { 0.0 });
+            }
+        }
+        let inputs = Tensor::from_vec(inputs, (b, t), device)?;
+        let outputs = Tensor::from_vec(outputs, (b, t, 1), device)?;
+        let count: f32 = mask.iter().sum();
+        let mask = Tensor::from_vec(mask, (b, t), device)?;
+        let refs: Vec<&crate::model::PrefilledQuery> = queries.iter().map(|q| q.as_ref()).collect();
+        let logits = self.train_model.decode_teacher_forced(&refs, &inputs)?;
+        let log_probs = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        let picked = log_probs.gather(&outputs, 2)?.squeeze(2)?;
+        Ok(((picked * mask)?.sum_all()? / (-(count as f64)))?)
+    }
+
+    /// Normalized action MSE of the served query on validation steps: async
+    /// (motion from the previous frame) for RT-H, the flat query for flat.
+    fn validate(&self, examples: &Examples, val: &[usize]) -> Result<f64> {
+        let source = if self.opts.flat {
+            MotionSource::Flat
+        } else {
+            MotionSource::PreviousFrame
+        };
+        let answers = answer(&self.policy, examples, val, &source)?;
+        let truth: Vec<&[f32]> = val
+            .iter()
+            .map(|&i| examples.all[i].action.as_slice())
+            .collect();
+        Ok(normalized_mse(&self.policy, &answers.actions, &truth))
+    }
+
+    fn trained_config(
+        &self,
+        examples: &Examples,
+        state: &RunState,
+        split: (usize, usize),
+    ) -> CheckpointConfig {
+        let objective = if self.opts.flat { "flat" } else { "rt-h" };
+        let mut config = self.config.clone();
+        config.name = self.opts.name.clone();
+        config.trained = true;
+        config.training = format!(
+            "TRAINED by `rth-models train` ({objective}) on {} scripted-expert steps of the MuJoCo tabletop; weights of step {} of {}",
+            examples.all.len(),
+            state.best_step,
+            self.opts.steps
+        );
+        config.training_run = Some(TrainingRun {
+            command: self.opts.command.clone(),
+            objective: objective.into(),
+            datasets: examples.sources.clone(),
+            seed: self.opts.seed,
+            steps: self.opts.steps,
+            batch_frames: self.opts.batch_frames,
+            peak_lr: self.opts.peak_lr,
+            best_step: state.best_step,
+            best_val_action_mse: state.best_val_action_mse,
+            train_episodes: split.0,
+            val_episodes: split.1,
+            wall_seconds: state.elapsed_secs,
+        });
+        config
+    }
+}
+
+/// Replaces `dir` by what `write` puts in a fresh sibling directory: the old
+/// one is moved aside first, so an interrupted save leaves one whole copy.
+fn replace_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = dir.with_extension("tmp");
+    let old = dir.with_extension("old");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    write(&tmp)?;
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+        }
+        std::fs::rename(dir, &old).map_err(io_err(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io_err(&tmp))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+/// `last/`, or `last.old/` if a save was cut off between its two renames.
+fn resumable_dir(out: &Path) -> Option<PathBuf> {
+    let last = out.join(LAST_DIR);
+    let old = last.with_extension("old");
+    [last, old]
+        .into_iter()
+        .find(|d| d.join(STATE_FILE).is_file())
+}
+
+fn episodes_of(examples: &Examples, idx: &[usize]) -> usize {
+    idx.iter()
+        .map(|&i| examples.all[i].episode)
+        .collect::<std::collections::BTreeSet<_>>()
+        .len()
+}
+
+/// Up to `n` steps spread evenly over `idx`.
+fn spread(idx: &[usize], n: usize) -> Vec<usize> {
+    if idx.len() <= n {
+        return idx.to_vec();
+    }
+    (0..n).map(|k| idx[k * idx.len() / n]).collect()
+}
+
+/// Runs (or resumes) a training run; `stop` ends it early with a loadable `last/`.
+pub fn train(
+    opts: TrainOptions,
+    stop: &AtomicBool,
+    mut progress: impl FnMut(Progress<'_>),
+) -> Result<TrainOutcome> {
+    if opts.batch_frames == 0
+        || opts.steps == 0
+        || opts.eval_every == 0
+        || opts.checkpoint_every == 0
+    {
+        return Err(ModelError::InvalidConfig(
+            "steps, batch_frames, eval_every and checkpoint_every must be at least 1".into(),
+        ));
+    }
+    if opts.datasets.is_empty() {
+        return Err(ModelError::InvalidConfig("no dataset given".into()));
+    }
+    std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
+    let resume_from = if opts.resume {
+        Some(resumable_dir(&opts.out).ok_or_else(|| {
+            ModelError::Checkpoint(format!(
+                "--resume: {} has no {LAST_DIR}/ with {STATE_FILE} to resume from",
+                opts.out.display()
+            ))
+        })?)
+    } else {
+        if opts.out.join(LOG_FILE).exists() {
+            return Err(ModelError::Checkpoint(format!(
+                "{} already holds a run (its {LOG_FILE}); pass --resume to continue it or choose another --out",
+                opts.out.display()
+            )));
+        }
+        None
+    };
+
+    let (mut trainer, mut state) = match &resume_from {
+        Some(dir) => {
+            let files = CheckpointFiles::read_dir(dir)?;
+            let config = CheckpointConfig::from_json(
+                std::str::from_utf8(&files.config)
+                    .map_err(|_| ModelError::InvalidConfig("config.json is not UTF-8".into()))?,
+            )?;
+            let weights = candle_core::safetensors::load_buffer(&files.weights, &Device::Cpu)?;
+            let tokenizer_json = String::from_utf8_lossy(&files.tokenizer).into_owned();
+            let state: RunState = serde_json::from_str(
+                &std::fs::read_to_string(dir.join(STATE_FILE)).map_err(io_err(dir))?,
+            )
+            .map_err(|e| ModelError::Checkpoint(format!("{STATE_FILE}: {e}")))?;
+            let mut trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json)?;
+            let moments = candle_core::safetensors::load(dir.join(OPTIMIZER_FILE), &Device::Cpu)?;
+            trainer.optimizer.load_state(&moments, state.step)?;
+            (trainer, state)
+        }
+        None => {
+            let (config, tokenizer_json) = fresh_config(&InitOptions {
+                name: opts.name.clone(),
+                preset: opts.preset.clone(),
+                action_space: ActionSpace::tabletop(),
+                seed: opts.seed,
+                storage: DType::F32,
+            })?;
+            let weights = seeded_weights(&config.architecture, opts.seed)?;
+            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json)?;
+            let state = RunState {
+                step: 0,
+                best_step: 0,
+                best_val_action_mse: f64::INFINITY,
+                elapsed_secs: 0.0,
+            };
+            (trainer, state)
+        }
+    };
+
+    let examples = Examples::load(&opts.datasets, &trainer.policy, opts.include_failed, |n| {
+        if n % 2000 == 0 {
+            progress(Progress::Loading { steps: n })
+        }
+    })?;
+    let (train_idx, val_idx) = examples.split(opts.val_fraction, opts.seed);
+    if train_idx.is_empty() || val_idx.is_empty() {
+        return Err(ModelError::InvalidConfig(format!(
+            "the split left {} training and {} validation steps; give more episodes or another --val-fraction",
+            train_idx.len(),
+            val_idx.len()
+        )));
+    }
+    let split = (
+        episodes_of(&examples, &train_idx),
+        episodes_of(&examples, &val_idx),
+    );
+    let val_subset = spread(&val_idx, opts.val_steps.max(1));
+    progress(Progress::Started {
+        total_steps: opts.steps,
+        from_step: state.step,
+        train: train_idx.len(),
+        val: val_idx.len(),
+    });
+
+    let log_path = opts.out.join(LOG_FILE);
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(io_err(&log_path))?;
+    let started = Instant::now();
+    let elapsed_before = state.elapsed_secs;
+    let mut window = (Instant::now(), 0usize);
+    let mut interrupted = false;
+
+    let save_last = |trainer: &Trainer, state: &RunState| -> Result<()> {
+        let dir = opts.out.join(LAST_DIR);
+        let mut config = trainer.trained_config(&examples, state, split);
+        config.training = format!(
+            "in training: step {} of {} (`rth-models train --resume` continues it)",
+            state.step, opts.steps
+        );
+        config.trained = state.step > 0;
+        replace_dir(&dir, |tmp| {
+            write_checkpoint(tmp, &config, &trainer.tokenizer_json, &trainer.weights())?;
+            candle_core::safetensors::save(
+                &trainer.optimizer.state_tensors(),
+                tmp.join(OPTIMIZER_FILE),
+            )?;
+            let text = serde_json::to_string_pretty(state).expect("state serializes");
+            std::fs::write(tmp.join(STATE_FILE), text).map_err(io_err(tmp))
+        })
+    };
+
+    while state.step < opts.steps {
+        if stop.load(Ordering::SeqCst) {
+            interrupted = true;
+            break;
+        }
+        // One generator per step, from the seed and the step: a resumed run
+        // draws the same batches and augmentations as an uninterrupted one.
+        let mut rng =
+            StdRng::seed_from_u64(opts.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ state.step);
+        let batch: Vec<usize> = (0..opts.batch_frames)
+            .map(|_| train_idx[rng.random_range(0..train_idx.len())])
+            .collect();
+        let (loss, action_loss, motion_loss) = trainer.batch_loss(&examples, &batch, &mut rng)?;
+        let total = loss.to_scalar::<f32>()? as f64;
+        if !total.is_finite() {
+            return Err(ModelError::InvalidConfig(format!(
+                "the loss became {total} at step {}; lower --lr",
+                state.step
+            )));
+        }
+        let grads = loss.backward()?;
+        let norm = trainer.optimizer.grad_norm(&grads)?;
+        let lr = learning_rate(
+            state.step,
+            opts.warmup_steps,
+            opts.steps,
+            opts.peak_lr,
+            opts.final_lr_fraction,
+        );
+        trainer
+            .optimizer
+            .step(&grads, lr, clip_scale(norm, opts.max_grad_norm))?;
+        state.step += 1;
+        window.1 += batch.len();
+        let rate = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
+        if window.0.elapsed().as_secs() >= 30 {
+            window = (Instant::now(), 0);
+        }
+        state.elapsed_secs = elapsed_before + started.elapsed().as_secs_f64();
+
+        let evaluate = state.step % opts.eval_every == 0 || state.step == opts.steps;
+        let val_action_mse = if evaluate {
+            Some(trainer.validate(&examples, &val_subset)?)
+        } else {
+            None
+        };
+        let line = LogLine {
+            step: state.step,
+            loss: total,
+            action_loss,
+            motion_loss,
+            lr,
+            grad_norm: norm,
+            examples_per_sec: rate,
+            val_action_mse,
+            elapsed_secs: state.elapsed_secs,
+        };
+        writeln!(
+            log,
+            "{}",
+            serde_json::to_string(&line).expect("log serializes")
+        )
+        .map_err(io_err(&log_path))?;
+        progress(Progress::Step(&line));
+        if let Some(mse) = val_action_mse {
+            if mse < state.best_val_action_mse {
+                state.best_val_action_mse = mse;
+                state.best_step = state.step;
+                let dir = opts.out.join(BEST_DIR);
+                let config = trainer.trained_config(&examples, &state, split);
+                replace_dir(&dir, |tmp| {
+                    write_checkpoint(tmp, &config, &trainer.tokenizer_json, &trainer.weights())
+                })?;
+                progress(Progress::Saved {
+                    dir: &dir,
+                    best: true,
+                });
+            }
+        }
+        if state.step % opts.checkpoint_every == 0 || state.step == opts.steps {
+            save_last(&trainer, &state)?;
+            progress(Progress::Saved {
+                dir: &opts.out.join(LAST_DIR),
+                best: false,
+            });
+        }
+    }
+    if interrupted {
+        save_last(&trainer, &state)?;
+        progress(Progress::Saved {
+            dir: &opts.out.join(LAST_DIR),
+            best: false,
+        });
+    }
+    // The final `best/` records the whole run's length and time.
+    let best_dir = opts.out.join(BEST_DIR);
+    if best_dir.join(crate::checkpoint::CONFIG_FILE).is_file() && !interrupted {
+        let files = CheckpointFiles::read_dir(&best_dir)?;
+        let weights = candle_core::safetensors::load_buffer(&files.weights, &Device::Cpu)?;
+        let config = trainer.trained_config(&examples, &state, split);
+        write_checkpoint(&best_dir, &config, &trainer.tokenizer_json, &weights)?;
+        load_with_kernels(
+            &CheckpointFiles::read_dir(&best_dir)?,
+            &Device::Cpu,
+            Kernels::Fused,
+        )?;
+    }
+    Ok(TrainOutcome {
+        best_dir,
+        best_step: state.best_step,
+        best_val_action_mse: state.best_val_action_mse,
+        last_step: state.step,
+        interrupted,
+    })
+}
+
+/// Reads a run's `log.jsonl`.
+pub fn read_log(path: &Path) -> Result<Vec<LogLine>> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str(l).map_err(|e| ModelError::Dataset {
+                path: path.to_path_buf(),
+                reason: format!("line {}: {e}", n + 1),
+            })
+        })
+        .collect()
+}
