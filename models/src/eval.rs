@@ -183,6 +183,11 @@ pub struct MotionAccuracy {
     pub exact: f64,
     /// The same, comparing only the leading dimension and its sign.
     pub dominant: f64,
+    /// How often the predicted motion differs between frame t − 1 and frame t:
+    /// a query that ignores the image never changes its answer within a task.
+    pub changes_between_frames: f64,
+    /// How often the labels do (motion of step t against that of step t + 1).
+    pub label_changes_between_frames: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -233,11 +238,15 @@ pub fn offline_report(
         });
     }
     let predicted = predict_motions(rth, examples, idx)?;
-    let (mut exact, mut dom) = (0usize, 0usize);
-    for (p, &i) in predicted.iter().zip(idx) {
+    let prev: Vec<usize> = idx.iter().map(|&i| previous_step(examples, i)).collect();
+    let predicted_before = predict_motions(rth, examples, &prev)?;
+    let (mut exact, mut dom, mut changes, mut label_changes) = (0usize, 0usize, 0usize, 0usize);
+    for ((p, before), &i) in predicted.iter().zip(&predicted_before).zip(idx) {
         let want = &examples.all[i].next_motion;
         exact += (p == want) as usize;
         dom += same_dominant(rth, p, want) as usize;
+        changes += (p != before) as usize;
+        label_changes += (examples.all[i].motion != *want) as usize;
     }
     let n = idx.len().max(1) as f64;
     let episodes: std::collections::BTreeSet<usize> =
@@ -249,6 +258,8 @@ pub fn offline_report(
         motion_accuracy: MotionAccuracy {
             exact: exact as f64 / n,
             dominant: dom as f64 / n,
+            changes_between_frames: changes as f64 / n,
+            label_changes_between_frames: label_changes as f64 / n,
         },
     })
 }

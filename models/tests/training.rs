@@ -326,3 +326,73 @@ mod runs {
         }
     }
 }
+
+/// The image path learns: with one prompt and two frames that want different
+/// answers, only the image can tell them apart.
+#[test]
+fn the_model_learns_to_answer_from_the_image() {
+    use rth_models::training::optim::{AdamW, AdamWConfig};
+
+    let dev = Device::Cpu;
+    let tokenizer = PolicyTokenizer::from_bytes(build_tokenizer_json(256).as_bytes(), 256).unwrap();
+    let cfg = ArchConfig {
+        image_size: 24,
+        patch_size: 6,
+        width: 32,
+        heads: 2,
+        mlp_dim: 64,
+        vit_layers: 1,
+        encoder_layers: 1,
+        decoder_layers: 1,
+        max_prompt_len: 16,
+        max_decode_len: 4,
+        ..ArchConfig::tiny(tokenizer.vocab_size())
+    };
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let model = RthModel::new(&cfg, vb, Kernels::Differentiable).unwrap();
+    let vars = varmap.data().lock().unwrap().clone();
+    let mut opt = AdamW::new(&vars, AdamWConfig::default()).unwrap();
+    // A dark frame and a bright one.
+    let pixels = Tensor::cat(
+        &[
+            Tensor::full(-0.8f32, (1, 3, 24, 24), &dev).unwrap(),
+            Tensor::full(0.8f32, (1, 3, 24, 24), &dev).unwrap(),
+        ],
+        0,
+    )
+    .unwrap();
+    let prompt = tokenizer.encode("pick the red cube").unwrap();
+    let a = tokenizer.action_base;
+    let inputs = Tensor::new(&[[tokenizer.bos], [tokenizer.bos]], &dev).unwrap();
+    let targets = Tensor::new(&[a + 10, a + 200], &dev).unwrap();
+    let mut loss_value = f32::INFINITY;
+    for _ in 0..150 {
+        let images = model.encode_images(&pixels).unwrap();
+        let items: Vec<PrefillItem> = images
+            .iter()
+            .map(|image| PrefillItem {
+                image,
+                prompt: &prompt,
+            })
+            .collect();
+        let queries: Vec<Arc<_>> = model
+            .prefill(&items)
+            .unwrap()
+            .into_iter()
+            .map(Arc::new)
+            .collect();
+        let refs: Vec<&_> = queries.iter().map(|q| q.as_ref()).collect();
+        let logits = model.decode_teacher_forced(&refs, &inputs).unwrap();
+        let loss = candle_nn::loss::cross_entropy(
+            &logits.reshape(((), cfg.vocab_size)).unwrap(),
+            &targets,
+        )
+        .unwrap();
+        loss_value = loss.to_scalar::<f32>().unwrap();
+        let grads = loss.backward().unwrap();
+        opt.step(&grads, 3e-3, 1.0).unwrap();
+    }
+    // Telling the frames apart drives the loss to ~0; ignoring them leaves ln 2.
+    assert!(loss_value < 0.1, "loss {loss_value}: the image is ignored");
+}

@@ -19,7 +19,7 @@ def test_wilson_interval_matches_known_values():
     lo, hi = wilson_interval(0, 10)
     assert lo == 0.0 and abs(hi - 0.2775) < 1e-3
     lo, hi = wilson_interval(50, 50)
-    assert abs(lo - 0.9287) < 1e-3 and hi == 1.0
+    assert abs(lo - 0.9287) < 1e-3 and abs(hi - 1.0) < 1e-12
     assert wilson_interval(0, 0) == (0.0, 1.0)
 
 

@@ -94,6 +94,9 @@ enum Command {
         /// Also list the top-k motions by beam search.
         #[arg(long, default_value_t = 0)]
         top_k: usize,
+        /// The flat RT-2 action query only (for flat checkpoints); ignores --motion.
+        #[arg(long)]
+        flat: bool,
         #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
         threads: usize,
     },
@@ -297,6 +300,7 @@ fn main() -> Result<()> {
             task,
             motion,
             top_k,
+            flat,
             threads,
         } => {
             let pool = model_thread_pool(threads)?;
@@ -311,7 +315,9 @@ fn main() -> Result<()> {
                     task: &task,
                     previous_motion: motion.as_deref(),
                 };
-                let mode = if motion.is_some() {
+                let mode = if flat {
+                    StepMode::Flat
+                } else if motion.is_some() {
                     StepMode::Async
                 } else {
                     StepMode::Sync

@@ -112,6 +112,8 @@ pub enum Progress<'a> {
         from_step: u64,
         train: usize,
         val: usize,
+        /// Best validation action MSE so far (infinite for a new run).
+        best_val_action_mse: f64,
     },
     Step(&'a LogLine),
     Saved {
@@ -505,6 +507,7 @@ pub fn train(
         from_step: state.step,
         train: train_idx.len(),
         val: val_idx.len(),
+        best_val_action_mse: state.best_val_action_mse,
     });
 
     let log_path = opts.out.join(LOG_FILE);

@@ -99,7 +99,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
                 from_step,
                 train,
                 val,
+                best_val_action_mse,
             } => {
+                best = best_val_action_mse;
                 bar.set_length(total_steps);
                 bar.set_position(from_step);
                 bar.reset_eta();
@@ -249,10 +251,16 @@ fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
     for row in &report.rows {
         println!("| {} | {} | {:.5} |", row.model, row.motion, row.mse);
     }
+    let acc = &report.motion_accuracy;
     println!(
         "\nMotion query (frame t → motion of step t+1): exact phrase {:.1} %, leading dimension and sign {:.1} %",
-        100.0 * report.motion_accuracy.exact,
-        100.0 * report.motion_accuracy.dominant
+        100.0 * acc.exact,
+        100.0 * acc.dominant
+    );
+    println!(
+        "Its answer changes between consecutive frames on {:.1} % of steps (the labels change on {:.1} %; a query blind to the image never changes)",
+        100.0 * acc.changes_between_frames,
+        100.0 * acc.label_changes_between_frames
     );
     if forced.is_empty() {
         return;

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Closed-loop evaluation of the shipped checkpoints through the real server, as
+# in loadtest/RESULTS.md: RT-H async, RT-H sync, the flat baseline, and RT-H with
+# the scripted operator's language corrections, on the evaluation seeds.
+#
+#   loadtest/closed-loop-eval.sh [EPISODES_PER_TASK] [OUT_DIR]
+#
+# Needs target/release/rth-server (cargo build --release --workspace --bins) and
+# .venv with client/python installed (./test.sh makes it). Servers listen on
+# 127.0.0.1 only and are stopped when the script ends.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+EPISODES="${1:-50}"
+OUT="${2:-loadtest/out/closed-loop}"
+SERVER=target/release/rth-server
+[ -x "$SERVER" ] || { echo "build it first: cargo build --release --workspace --bins" >&2; exit 1; }
+[ -x .venv/bin/rth-eval ] || { echo "install the client first: ./test.sh, or pip install -e client/python" >&2; exit 1; }
+mkdir -p "$OUT"
+export MUJOCO_GL=egl RAYON_NUM_THREADS=1
+
+pids=()
+cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
+trap cleanup EXIT
+
+start() { # name grpc-port http-port [server flags...]
+  local name=$1 grpc=$2 http=$3; shift 3
+  "$SERVER" --grpc-addr "127.0.0.1:$grpc" --http-addr "127.0.0.1:$http" --threads 1 \
+    --corrections "$OUT/$name.rthc" "$@" >"$OUT/$name-server.log" 2>&1 &
+  pids+=($!)
+  for _ in $(seq 100); do
+    curl -sf "127.0.0.1:$http/readyz" >/dev/null 2>&1 && return 0
+    sleep 0.2
+  done
+  echo "the $name server did not become ready; see $OUT/$name-server.log" >&2
+  exit 1
+}
+
+start rth 50361 8361
+start flat 50362 8362 --checkpoint models/checkpoints/rth-tabletop-flat
+
+run() { # name server mode [rth-eval flags...]
+  local name=$1 server=$2 mode=$3; shift 3
+  echo "== $name"
+  .venv/bin/rth-eval --server "$server" --mode "$mode" --episodes "$EPISODES" --json "$OUT/$name.json" "$@" | tee "$OUT/$name.md"
+}
+
+run rth-async 127.0.0.1:50361 async
+run rth-sync 127.0.0.1:50361 sync
+run flat 127.0.0.1:50362 flat
+run rth-async-corrected 127.0.0.1:50361 async --operator scripted
+echo "reports in $OUT"
