@@ -89,7 +89,7 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
         term.wait_for("waiting for the session's first step")  # subscribed: the snapshot came
         first = server.step(frame, TASK, session_id="py-console", episode_id="c0")
         screen = term.wait_for(f"step: {first.step_index}")
-        assert "UNTRAINED" in screen and f"predicted motion: {first.predicted_motion}" in screen
+        assert "checkpoint rth-tabletop (trained)" in screen and f"predicted motion: {first.predicted_motion}" in screen
 
         term.send(LEFT_ARROW)
         term.wait_for("CORRECTING 'move arm left'")
