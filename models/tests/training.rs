@@ -9,9 +9,8 @@ use rth_models::nn::Kernels;
 use rth_models::vocab::{build_tokenizer_json, PolicyTokenizer};
 use rth_models::{ArchConfig, PrefillItem, RthModel};
 
-#[test]
-fn one_optimizer_step_gives_every_parameter_a_gradient() {
-    let dev = Device::Cpu;
+/// A small model with differentiable kernels whose weights live in the returned map.
+fn small_trainable_model(max_prompt_len: usize) -> (PolicyTokenizer, ArchConfig, VarMap, RthModel) {
     let tokenizer = PolicyTokenizer::from_bytes(build_tokenizer_json(256).as_bytes(), 256).unwrap();
     let cfg = ArchConfig {
         image_size: 24,
@@ -22,29 +21,27 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
         vit_layers: 1,
         encoder_layers: 1,
         decoder_layers: 1,
-        max_prompt_len: 8,
+        max_prompt_len,
         max_decode_len: 4,
         ..ArchConfig::tiny(tokenizer.vocab_size())
     };
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let model = RthModel::new(&cfg, vb, Kernels::Differentiable).unwrap();
+    (tokenizer, cfg, varmap, model)
+}
 
-    let pixels = Tensor::randn(0f32, 1.0, (2, 3, 24, 24), &dev).unwrap();
-    let images = model.encode_images(&pixels).unwrap();
-    // Prompts fill every prompt position so each positional row is used.
-    let prompts = [
-        tokenizer
-            .encode("pick the red cube in the bowl now")
-            .unwrap(),
-        tokenizer
-            .encode("push the blue cube left and then up")
-            .unwrap(),
-    ];
-    let prompts: Vec<Vec<u32>> = prompts.iter().map(|p| p[..8].to_vec()).collect();
+/// Teacher-forced logits of `inputs` for each frame of `pixels` with its prompt.
+fn teacher_forced(
+    model: &RthModel,
+    pixels: &Tensor,
+    prompts: &[&[u32]],
+    inputs: &Tensor,
+) -> Tensor {
+    let images = model.encode_images(pixels).unwrap();
     let items: Vec<PrefillItem> = images
         .iter()
-        .zip(&prompts)
+        .zip(prompts)
         .map(|(image, prompt)| PrefillItem { image, prompt })
         .collect();
     let queries: Vec<Arc<_>> = model
@@ -54,6 +51,25 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
         .map(Arc::new)
         .collect();
     let refs: Vec<&_> = queries.iter().map(|q| q.as_ref()).collect();
+    model.decode_teacher_forced(&refs, inputs).unwrap()
+}
+
+#[test]
+fn one_optimizer_step_gives_every_parameter_a_gradient() {
+    let dev = Device::Cpu;
+    let (tokenizer, cfg, varmap, model) = small_trainable_model(8);
+
+    let pixels = Tensor::randn(0f32, 1.0, (2, 3, 24, 24), &dev).unwrap();
+    // Prompts fill every prompt position so each positional row is used.
+    let prompts = [
+        tokenizer
+            .encode("pick the red cube in the bowl now")
+            .unwrap(),
+        tokenizer
+            .encode("push the blue cube left and then up")
+            .unwrap(),
+    ];
+    let prompts: Vec<&[u32]> = prompts.iter().map(|p| &p[..8]).collect();
     let a = tokenizer.action_base;
     let inputs = Tensor::new(
         &[
@@ -71,7 +87,7 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
         &dev,
     )
     .unwrap();
-    let logits = model.decode_teacher_forced(&refs, &inputs).unwrap();
+    let logits = teacher_forced(&model, &pixels, &prompts, &inputs);
     let loss = candle_nn::loss::cross_entropy(
         &logits.reshape(((), cfg.vocab_size)).unwrap(),
         &targets.flatten_all().unwrap(),
@@ -334,23 +350,7 @@ fn the_model_learns_to_answer_from_the_image() {
     use rth_models::training::optim::{AdamW, AdamWConfig};
 
     let dev = Device::Cpu;
-    let tokenizer = PolicyTokenizer::from_bytes(build_tokenizer_json(256).as_bytes(), 256).unwrap();
-    let cfg = ArchConfig {
-        image_size: 24,
-        patch_size: 6,
-        width: 32,
-        heads: 2,
-        mlp_dim: 64,
-        vit_layers: 1,
-        encoder_layers: 1,
-        decoder_layers: 1,
-        max_prompt_len: 16,
-        max_decode_len: 4,
-        ..ArchConfig::tiny(tokenizer.vocab_size())
-    };
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let model = RthModel::new(&cfg, vb, Kernels::Differentiable).unwrap();
+    let (tokenizer, cfg, varmap, model) = small_trainable_model(16);
     let vars = varmap.data().lock().unwrap().clone();
     let mut opt = AdamW::new(&vars, AdamWConfig::default()).unwrap();
     // A dark frame and a bright one.
@@ -368,22 +368,7 @@ fn the_model_learns_to_answer_from_the_image() {
     let targets = Tensor::new(&[a + 10, a + 200], &dev).unwrap();
     let mut loss_value = f32::INFINITY;
     for _ in 0..150 {
-        let images = model.encode_images(&pixels).unwrap();
-        let items: Vec<PrefillItem> = images
-            .iter()
-            .map(|image| PrefillItem {
-                image,
-                prompt: &prompt,
-            })
-            .collect();
-        let queries: Vec<Arc<_>> = model
-            .prefill(&items)
-            .unwrap()
-            .into_iter()
-            .map(Arc::new)
-            .collect();
-        let refs: Vec<&_> = queries.iter().map(|q| q.as_ref()).collect();
-        let logits = model.decode_teacher_forced(&refs, &inputs).unwrap();
+        let logits = teacher_forced(&model, &pixels, &[&prompt, &prompt], &inputs);
         let loss = candle_nn::loss::cross_entropy(
             &logits.reshape(((), cfg.vocab_size)).unwrap(),
             &targets,

@@ -49,6 +49,46 @@ fn plot_err(e: impl std::fmt::Display) -> ModelError {
     ModelError::InvalidConfig(format!("cannot draw the learning curve: {e}"))
 }
 
+type Area<'b> = DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>;
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// Axes from 0 to `x_max` steps and 0 to a little over `y_max`, with a caption
+/// and a mesh when a font is available.
+fn axes<'a, 'b>(
+    area: &'a Area<'b>,
+    caption: &str,
+    x_max: f64,
+    y_max: f64,
+    text: bool,
+) -> Result<Chart<'a, 'b>> {
+    let mut builder = ChartBuilder::on(area);
+    builder.margin(12);
+    if text {
+        builder
+            .caption(caption, ("sans-serif", 18))
+            .x_label_area_size(30)
+            .y_label_area_size(52);
+    }
+    let mut chart = builder
+        .build_cartesian_2d(0.0..x_max, 0.0..y_max * 1.05)
+        .map_err(plot_err)?;
+    if text {
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .draw()
+            .map_err(plot_err)?;
+    }
+    Ok(chart)
+}
+
 /// Draws `log` into a `width`×`height` PNG at `path`.
 pub fn write_curve(log: &[LogLine], title: &str, path: &Path) -> Result<()> {
     let (width, height) = (900u32, 420u32);
@@ -74,24 +114,13 @@ pub fn write_curve(log: &[LogLine], title: &str, path: &Path) -> Result<()> {
             .fold(0.0f64, f64::max)
             .max(1e-3);
 
-        let mut chart = ChartBuilder::on(&left);
-        chart.margin(12);
-        if text {
-            chart
-                .caption(format!("{title}: training loss"), ("sans-serif", 18))
-                .x_label_area_size(30)
-                .y_label_area_size(44);
-        }
-        let mut chart = chart
-            .build_cartesian_2d(0.0..max_step, 0.0..top * 1.05)
-            .map_err(plot_err)?;
-        if text {
-            chart
-                .configure_mesh()
-                .x_desc("step")
-                .draw()
-                .map_err(plot_err)?;
-        }
+        let mut chart = axes(
+            &left,
+            &format!("{title}: training loss"),
+            max_step,
+            top,
+            text,
+        )?;
         let a = chart
             .draw_series(LineSeries::new(action, &BLUE))
             .map_err(plot_err)?;
@@ -118,24 +147,13 @@ pub fn write_curve(log: &[LogLine], title: &str, path: &Path) -> Result<()> {
         }
 
         let val_top = val.iter().map(|p| p.1).fold(0.0f64, f64::max).max(1e-4);
-        let mut chart = ChartBuilder::on(&right);
-        chart.margin(12);
-        if text {
-            chart
-                .caption("validation action MSE (normalized)", ("sans-serif", 18))
-                .x_label_area_size(30)
-                .y_label_area_size(52);
-        }
-        let mut chart = chart
-            .build_cartesian_2d(0.0..max_step, 0.0..val_top * 1.05)
-            .map_err(plot_err)?;
-        if text {
-            chart
-                .configure_mesh()
-                .x_desc("step")
-                .draw()
-                .map_err(plot_err)?;
-        }
+        let mut chart = axes(
+            &right,
+            "validation action MSE (normalized)",
+            max_step,
+            val_top,
+            text,
+        )?;
         chart
             .draw_series(LineSeries::new(val.clone(), &BLACK))
             .map_err(plot_err)?;
