@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import asdict
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
     for task in args.tasks or list(TASKS):
         reports, corrections = [], []
         for k in range(args.episodes):
-            session = f"rth-eval-{args.mode}"
+            session = f"rth-eval-{args.mode}-{args.operator}-{os.getpid()}"
             operator = ScriptedOperator(client, session, args.patience, args.expire_steps) if args.operator == "scripted" else None
             on_step = (lambda frame, result, op=operator: op.review(env, result.step_index)) if operator else None
             try:
