@@ -16,7 +16,7 @@ use crate::error::Result;
 use crate::model::ImageState;
 use crate::motion::{LanguageMotion, MotionComponent};
 use crate::policy::Policy;
-use crate::training::examples::{frame_pixels, Augmentation, Examples};
+use crate::training::examples::{Augmentation, Examples};
 
 /// Where an action query's motion comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -45,20 +45,13 @@ pub struct Answers {
 const BATCH: usize = 16;
 
 fn encode(policy: &Policy, examples: &Examples, idx: &[usize]) -> Result<Vec<Arc<ImageState>>> {
-    let mut rng = StdRng::seed_from_u64(0);
-    let pixels = idx
-        .iter()
-        .map(|&i| {
-            frame_pixels(
-                &examples.all[i].pixels,
-                examples.image_size,
-                &policy.config.image,
-                &Augmentation::NONE,
-                &mut rng,
-                &Device::Cpu,
-            )
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let pixels = examples.pixels(
+        idx,
+        &policy.config.image,
+        &Augmentation::NONE,
+        &mut StdRng::seed_from_u64(0),
+        &Device::Cpu,
+    )?;
     policy.encode_pixels(&pixels)
 }
 

@@ -200,6 +200,20 @@ impl Examples {
         Ok(())
     }
 
+    /// Normalized `[3, S, S]` pixels of the steps `idx`, augmented with `rng`.
+    pub fn pixels(
+        &self,
+        idx: &[usize],
+        norm: &ImageNormalization,
+        aug: &Augmentation,
+        rng: &mut StdRng,
+        device: &Device,
+    ) -> Result<Vec<Tensor>> {
+        idx.iter()
+            .map(|&i| frame_pixels(&self.all[i].pixels, self.image_size, norm, aug, rng, device))
+            .collect()
+    }
+
     /// Splits episodes into (train, validation) step indices: a seeded shuffle
     /// of each task's episodes, `val_fraction` of them (at least one per task
     /// with two or more episodes) held out.

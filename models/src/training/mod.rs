@@ -38,7 +38,7 @@ use crate::nn::Kernels;
 use crate::policy::Policy;
 use crate::vocab::PolicyTokenizer;
 use crate::ActionSpace;
-use examples::{frame_pixels, Augmentation, Examples};
+use examples::{Augmentation, Examples};
 use optim::{clip_scale, learning_rate, AdamW, AdamWConfig};
 
 pub const BEST_DIR: &str = "best";
@@ -222,19 +222,13 @@ impl Trainer {
     ) -> Result<(Tensor, f64, Option<f64>)> {
         let model = &self.train_model;
         let device = model.device().clone();
-        let pixels = batch
-            .iter()
-            .map(|&i| {
-                frame_pixels(
-                    &examples.all[i].pixels,
-                    examples.image_size,
-                    &self.config.image,
-                    &self.opts.augmentation,
-                    rng,
-                    &device,
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let pixels = examples.pixels(
+            batch,
+            &self.config.image,
+            &self.opts.augmentation,
+            rng,
+            &device,
+        )?;
         let images = model.encode_images(&Tensor::stack(&pixels, 0)?)?;
         let mut items: Vec<PrefillItem> = batch
             .iter()
