@@ -401,12 +401,29 @@ impl Default for BatchLimits {
     }
 }
 
+/// Name of the mean training frame in a checkpoint's weights (not trained).
+pub const PIXEL_MEAN: &str = "vit.pixel_mean";
+
+/// The mean training frame `[1, 3, S, S]` in normalized pixels, which
+/// [`RthModel::encode_images`] subtracts from every frame. With a fixed camera
+/// the static scene then contributes almost nothing and what moves (the arm,
+/// the objects) dominates the patches. Zeros for checkpoints without one.
+fn pixel_mean(vit_vb: &VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Tensor> {
+    let shape = (1, 3, cfg.image_size, cfg.image_size);
+    if vit_vb.contains_tensor("pixel_mean") {
+        vit_vb.get(shape, "pixel_mean")
+    } else {
+        Tensor::zeros(shape, DType::F32, vit_vb.device())
+    }
+}
+
 /// The whole network.
 pub struct RthModel {
     cfg: ArchConfig,
     limits: BatchLimits,
     kernels: Kernels,
     device: Device,
+    pixel_mean: Tensor,
     patch_embed: Linear,
     vit_positions: Tensor,
     vit: Vec<EncoderBlock>,
@@ -432,6 +449,7 @@ impl RthModel {
         let enc_vb = vb.pp("encoder");
         let dec_vb = vb.pp("decoder");
         Ok(Self {
+            pixel_mean: pixel_mean(&vit_vb, cfg)?,
             patch_embed: Linear::new(vit_vb.pp("patch_embed"), patch_dim, d)?,
             vit_positions: embedding_table(vit_vb.clone(), cfg.image_tokens(), d, "positions")?,
             vit: (0..cfg.vit_layers)
@@ -523,9 +541,10 @@ impl RthModel {
 
     fn encode_chunk(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
         let batch = pixels.dim(0)?;
+        let centered = pixels.broadcast_sub(&self.pixel_mean)?;
         let mut x = self
             .patch_embed
-            .forward(&self.patchify(pixels)?)?
+            .forward(&self.patchify(&centered)?)?
             .broadcast_add(&self.vit_positions)?;
         for block in &self.vit {
             x = block.forward(&x, None, None, self.kernels)?.0;

@@ -38,6 +38,9 @@ HOTKEYS = {
     ord("["): "rotate arm counterclockwise",
     ord("]"): "rotate arm clockwise",
 }
+ARROW_FINALS = {"A": curses.KEY_UP, "B": curses.KEY_DOWN, "C": curses.KEY_RIGHT, "D": curses.KEY_LEFT}
+ESC = 27
+ESCAPE_WAIT_MS = 50  # how long the rest of an escape sequence may take to arrive
 HELP = "arrows move | w/s up/down | o/c gripper | [ ] rotate | m type | k keep | p policy | q quit"
 
 
@@ -45,6 +48,35 @@ def _rpc_message(e: Exception) -> str:
     if isinstance(e, grpc.RpcError):
         return f"{e.code().name}: {e.details()}"
     return str(e)
+
+
+def read_escape(next_key) -> int | None:
+    """Decodes what follows an ESC that curses did not decode itself.
+
+    `next_key()` returns the next key, or -1 when none arrives in time. An arrow
+    sent as CSI (`ESC [ D`, normal cursor mode) or SS3 (`ESC O D`, keypad mode)
+    gives curses' arrow key; a lone ESC gives ESC; anything else (Alt+key,
+    function keys, modified arrows, a sequence cut short) gives None, so a key
+    that steers the robot is never guessed from the pieces of another.
+    """
+    intro = next_key()
+    if intro == -1:
+        return ESC
+    if intro not in (ord("["), ord("O")):
+        return None
+    params = ""
+    while True:
+        key = next_key()
+        if key == -1 or len(params) > 16:
+            return None
+        if 0x40 <= key <= 0x7E:  # the final byte of a CSI or SS3 sequence
+            break
+        if not 0x20 <= key <= 0x3F:
+            return None
+        params += chr(key)
+    if params in ("", "1"):
+        return ARROW_FINALS.get(chr(key))
+    return None
 
 
 class Operator:
@@ -160,8 +192,14 @@ def screen_lines(target: str, info, session_id: str, watcher: Watcher, operator:
     return lines
 
 
+def _key_within(stdscr, ms: int) -> int:
+    stdscr.timeout(ms)
+    return stdscr.getch()
+
+
 def run_ui(stdscr, client: RthClient, info, session_id: str, operator: Operator, watcher: Watcher) -> None:
     curses.curs_set(0)
+    curses.set_escdelay(ESCAPE_WAIT_MS)
     stdscr.keypad(True)
     stdscr.timeout(100)
     typing: str | None = None
@@ -178,12 +216,17 @@ def run_ui(stdscr, client: RthClient, info, session_id: str, operator: Operator,
         key = stdscr.getch()
         if key == -1:
             continue
+        if key == ESC:
+            key = read_escape(lambda: _key_within(stdscr, ESCAPE_WAIT_MS))
+            stdscr.timeout(100)
+            if key is None:
+                continue
         if typing is not None:
             if key in (curses.KEY_ENTER, 10, 13):
                 if typing.strip():
                     operator.correct(typing.strip())
                 typing = None
-            elif key == 27:
+            elif key == ESC:
                 typing = None
             elif key in (curses.KEY_BACKSPACE, 127, 8):
                 typing = typing[:-1]

@@ -14,12 +14,13 @@ import time
 import pyte
 import pytest
 
-from rth_client.console import Operator
+from rth_client.console import ESC, Operator, read_escape
 from rth_client.sim import TabletopEnv
 
 TASK = "pick the red cube"
 COLS, ROWS = 140, 24
 LEFT_ARROW = b"\x1bOD"  # xterm's kcub1 once curses turns the keypad on
+ARROWS = {"A": "move arm forward", "B": "move arm backward", "C": "move arm right", "D": "move arm left"}
 
 
 class Terminal:
@@ -163,3 +164,40 @@ def test_operator_reasks_at_a_fixed_frequency(server):
     assert not op.correct("fly away") and op.mode == "policy"
     with pytest.raises(ValueError):
         Operator(server, "x", reask_s=0)
+
+
+def test_every_arrow_steers_in_both_cursor_modes(server):
+    # A terminal in normal cursor mode sends ESC [ D, in keypad mode ESC O D.
+    term = console(server, "py-arrows")
+    try:
+        term.wait_for("waiting for the session's first step")
+        for final, motion in ARROWS.items():
+            for intro in (b"[", b"O"):
+                term.send(b"\x1b" + intro + final.encode())
+                term.wait_for(f"CORRECTING '{motion}'")
+                term.send(b"p")
+                term.wait_for("POLICY in control")
+        # Ctrl+Left has no hotkey; read as single keys its "[" would rotate the arm.
+        term.send(b"\x1b[1;5D" + b"m")
+        screen = term.wait_for("motion> _")  # every key before "m" is handled by now
+        assert "POLICY in control" in screen, screen
+        term.send(b"\rq")  # Enter on an empty motion leaves typing, q quits
+        assert term.proc.wait(timeout=15) == 0
+    finally:
+        term.close()
+
+
+def keys(data: bytes):
+    it = iter(data)
+    return lambda: next(it, -1)
+
+
+def test_escape_sequences_decode_or_are_ignored():
+    import curses
+
+    assert read_escape(keys(b"[D")) == curses.KEY_LEFT
+    assert read_escape(keys(b"OA")) == curses.KEY_UP
+    assert read_escape(keys(b"[1C")) == curses.KEY_RIGHT
+    assert read_escape(keys(b"")) == ESC  # a lone Esc
+    for unknown in (b"[1;5D", b"[15~", b"x", b"[", b"O", b"[12345678901234567890D", b"[\x01D"):
+        assert read_escape(keys(unknown)) is None, unknown

@@ -214,6 +214,35 @@ impl Examples {
             .collect()
     }
 
+    /// The mean normalized frame of the steps `idx`, `[1, 3, S, S]` (no augmentation).
+    pub fn mean_pixels(
+        &self,
+        idx: &[usize],
+        norm: &ImageNormalization,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let plane = self.image_size * self.image_size;
+        let mut sums = vec![0u64; 3 * plane];
+        for &i in idx {
+            for (p, rgb) in self.all[i].pixels.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    sums[c * plane + p] += rgb[c] as u64;
+                }
+            }
+        }
+        let n = idx.len().max(1) as f64;
+        let mean: Vec<f32> = sums
+            .iter()
+            .enumerate()
+            .map(|(k, &s)| {
+                let c = k / plane;
+                ((s as f64 / n / 255.0) as f32 - norm.mean[c]) / norm.std[c]
+            })
+            .collect();
+        let size = self.image_size;
+        Ok(Tensor::from_vec(mean, (1, 3, size, size), device)?)
+    }
+
     /// Splits episodes into (train, validation) step indices: a seeded shuffle
     /// of each task's episodes, `val_fraction` of them (at least one per task
     /// with two or more episodes) held out.

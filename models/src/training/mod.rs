@@ -33,7 +33,7 @@ use crate::checkpoint::{
 use crate::config::{CheckpointConfig, TrainingRun};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
-use crate::model::{BatchLimits, PrefillItem, RthModel};
+use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN};
 use crate::nn::Kernels;
 use crate::policy::Policy;
 use crate::vocab::PolicyTokenizer;
@@ -183,7 +183,8 @@ impl Trainer {
         let tokenizer =
             PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), config.action_space.bins)?;
         let policy = Policy::new(config.clone(), tokenizer, serve_model)?;
-        let vars: HashMap<String, Var> = varmap.data().lock().expect("not poisoned").clone();
+        let mut vars: HashMap<String, Var> = varmap.data().lock().expect("not poisoned").clone();
+        vars.remove(PIXEL_MEAN);
         let optimizer = AdamW::new(
             &vars,
             AdamWConfig {
@@ -200,6 +201,15 @@ impl Trainer {
             policy,
             optimizer,
         })
+    }
+
+    /// Sets the mean frame both models subtract (they share the variable).
+    fn set_pixel_mean(&self, mean: &Tensor) -> Result<()> {
+        let data = self.varmap.data().lock().expect("not poisoned");
+        let var = data
+            .get(PIXEL_MEAN)
+            .ok_or_else(|| ModelError::Checkpoint(format!("the run has no {PIXEL_MEAN}")))?;
+        Ok(var.set(mean)?)
     }
 
     fn weights(&self) -> HashMap<String, Tensor> {
@@ -466,7 +476,13 @@ pub fn train(
                 seed: opts.seed,
                 storage: DType::F32,
             })?;
-            let weights = seeded_weights(&config.architecture, opts.seed)?;
+            let mut weights = seeded_weights(&config.architecture, opts.seed)?;
+            let size = config.architecture.image_size;
+            // Set from the training frames once they are loaded.
+            weights.insert(
+                PIXEL_MEAN.to_string(),
+                Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?,
+            );
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json)?;
             let state = RunState {
                 step: 0,
@@ -490,6 +506,13 @@ pub fn train(
             train_idx.len(),
             val_idx.len()
         )));
+    }
+    if resume_from.is_none() {
+        trainer.set_pixel_mean(&examples.mean_pixels(
+            &train_idx,
+            &trainer.config.image,
+            &Device::Cpu,
+        )?)?;
     }
     let split = (
         episodes_of(&examples, &train_idx),
