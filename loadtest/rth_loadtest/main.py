@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rth_client.cli import friendly_errors, parser
 from .robot import RobotConfig, run_robot
 
 STEP_FIELDS = ["t_s", "client_ms", "queue_wait_ms", "model_ms", "batch_size"]
@@ -174,22 +175,23 @@ def parse_robots(text: str) -> list[int]:
     return ks
 
 
+@friendly_errors
 def main(argv=None) -> int:
     from rth_client.client import MODES, RthClient
     from rth_client.sim import TASKS
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    ap = parser(__doc__.split("\n\n")[0].replace("\n", " "))
     ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address of a running server (loopback only)")
-    ap.add_argument("--robots", type=parse_robots, default=[1, 4, 16], help="robot counts to run, one after another (default 1,4,16)")
+    ap.add_argument("--robots", type=parse_robots, default=[1, 4, 16], help="robot counts to run, one after another")
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per robot count (1..600)")
     ap.add_argument("--episodes-per-robot", type=int, default=0, help="stop a robot after this many episodes (0 = run for --duration)")
     ap.add_argument("--max-steps", type=int, default=40, help="steps per episode")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate; each action takes 1/hz s (0 = as fast as possible)")
-    ap.add_argument("--mode", default="async", choices=sorted(MODES))
-    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
+    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
     ap.add_argument("--honor-terminate", action="store_true", help="end episodes when the policy says terminate (off: the untrained checkpoint says it at once)")
     ap.add_argument("--task", action="append", dest="tasks", choices=sorted(TASKS), help="tasks to cycle through (default: all)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="episode seeds start here")
     ap.add_argument("--step-timeout", type=float, default=10.0, help="seconds before a step counts as DEADLINE_EXCEEDED")
     ap.add_argument("--out", type=Path, default=Path("loadtest/out"), help="directory for report.json, report.png, report.md")
     args = ap.parse_args(argv)

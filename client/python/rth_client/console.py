@@ -16,7 +16,6 @@ m or / = type a motion (Enter sends, Esc cancels), k = keep, p = policy, q = qui
 
 from __future__ import annotations
 
-import argparse
 import curses
 import sys
 import threading
@@ -24,6 +23,7 @@ import time
 
 import grpc
 
+from .cli import friendly_errors, parser
 from .client import RthClient
 
 HOTKEYS = {
@@ -240,8 +240,9 @@ def run_ui(stdscr, client: RthClient, info, session_id: str, operator: Operator,
             operator.on_key(key)
 
 
+@friendly_errors
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Watch a session and correct it in language.", epilog=HELP)
+    ap = parser("Watch a session and correct it in language.", epilog=HELP)
     ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
     ap.add_argument("--token", help="bearer token, if the server requires one")
     ap.add_argument("--session", required=True, help="the session (robot) to attach to")

@@ -20,7 +20,6 @@ it is an interrupted collection.
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import os
@@ -32,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import friendly_errors, parser
 from .binaries import find_binary
 from .experts import run_expert
 from .sim import ACTION_NAMES, CONTROL_HZ, TASKS, TabletopEnv
@@ -244,17 +244,18 @@ def read(root: Path) -> Dataset:
     return Dataset(root, info, episodes)
 
 
+@friendly_errors
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Record scripted-expert demonstrations as an rth-dataset/1 directory.")
+    ap = parser("Record scripted-expert demonstrations as an rth-dataset/1 directory.")
     ap.add_argument("--out", type=Path, required=True, help="dataset directory (must be empty unless --overwrite)")
     ap.add_argument("--episodes", type=int, default=20, help="episodes per task")
     ap.add_argument("--task", action="append", dest="tasks", help="a task (repeatable); default: all five")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k")
     ap.add_argument("--chunk-episodes", type=int, default=50, help="episodes per Parquet file")
-    ap.add_argument("--max-steps", type=int, default=80)
+    ap.add_argument("--max-steps", type=int, default=80, help="steps at most per episode")
     ap.add_argument("--server", help="label with this server's Label call (host:port) instead of `rth-models label`")
     ap.add_argument("--checkpoint", help="checkpoint directory for `rth-models label` (default: the committed one)")
-    ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--overwrite", action="store_true", help="replace what --out holds")
     args = ap.parse_args(argv)
     labeler = ServerLabeler(args.server) if args.server else CliLabeler(checkpoint=args.checkpoint)
     try:

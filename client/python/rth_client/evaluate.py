@@ -19,7 +19,6 @@ corrected steps per episode.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -29,6 +28,7 @@ from dataclasses import asdict
 
 import numpy as np
 
+from .cli import friendly_errors, parser
 from .client import MODES, RthClient
 from .operator import ScriptedOperator
 from .run import run_episode
@@ -89,15 +89,16 @@ def markdown(label: str, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+@friendly_errors
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Closed-loop success rates of the served policy on the simulator's tasks.")
+    ap = parser("Closed-loop success rates of the served policy on the simulator's tasks.")
     ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
     ap.add_argument("--token", help="bearer token, if the server requires one")
-    ap.add_argument("--mode", default="async", choices=sorted(MODES))
+    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
     ap.add_argument("--task", action="append", dest="tasks", choices=sorted(TASKS), help="a task (repeatable); default: all five")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
-    ap.add_argument("--max-steps", type=int, default=80)
+    ap.add_argument("--max-steps", type=int, default=80, help="steps at most per episode")
     ap.add_argument("--operator", choices=["none", "scripted"], default="none", help="scripted: correct the policy in language when it disagrees with the expert")
     ap.add_argument("--patience", type=int, default=2, help="scripted operator: disagreeing steps in a row before it corrects")
     ap.add_argument("--expire-steps", type=int, default=3, help="scripted operator: each correction expires after this many steps")

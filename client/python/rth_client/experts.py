@@ -9,12 +9,12 @@ of what the scene shows (waits last until the scene changes)."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 
+from .cli import friendly_errors, parser
 from .sim import ACTION_HIGH, TASKS, TabletopEnv
 
 # Gripper actions are rates: CLOSE/OPEN move the fingers, HOLD keeps them.
@@ -127,10 +127,11 @@ def run_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80) -> E
     return ExpertEpisode(task, seed, env.success(), actions, frames, states)
 
 
+@friendly_errors
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Measure the scripted experts' success rates.")
-    ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = parser("Measure the scripted experts' success rates.")
+    ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    ap.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
     args = ap.parse_args(argv)
     env = TabletopEnv()
     print("| task | episodes | success |\n|---|---:|---:|")

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .cli import friendly_errors, parser
 from .client import MODES, RthClient
 from .session import StreamingSession
 from .sim import TASKS, TabletopEnv
@@ -123,19 +124,20 @@ class GifRecorder:
         self.frames[0].save(path, save_all=True, append_images=self.frames[1:], duration=int(1000 / (hz or 10)), loop=0)
 
 
+@friendly_errors
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Run simulator episodes against a running rth server.")
+    ap = parser("Run simulator episodes against a running rth server.")
     ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
     ap.add_argument("--token", help="bearer token, if the server requires one")
-    ap.add_argument("--task", default="pick the red cube", choices=sorted(TASKS))
-    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--task", default="pick the red cube", choices=sorted(TASKS), help="the task to run")
+    ap.add_argument("--episodes", type=int, default=3, help="episodes to run")
     ap.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
-    ap.add_argument("--mode", default="async", choices=sorted(MODES))
-    ap.add_argument("--max-steps", type=int, default=60)
+    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
+    ap.add_argument("--max-steps", type=int, default=60, help="steps at most per episode")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate each action takes in wall clock; 0 = as fast as possible")
     ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
     ap.add_argument("--ignore-terminate", action="store_true", help="run --max-steps steps even when the policy says terminate")
-    ap.add_argument("--session-id", default="rth-run")
+    ap.add_argument("--session-id", default="rth-run", help="the session (robot) id; `rth-console --session` attaches to it")
     ap.add_argument("--gif", help="save a GIF per episode: PATH with {episode} in it, e.g. out/ep{episode}.gif")
     ap.add_argument("--json", help="write the per-episode reports here")
     args = ap.parse_args(argv)
