@@ -169,7 +169,20 @@ class Watcher:
             self._call.cancel()
 
 
-def screen_lines(target: str, info, session_id: str, watcher: Watcher, operator: Operator, typing: str | None) -> list[str]:
+def packed(prefix: str, items: list[str], width: int) -> list[str]:
+    """`items` after `prefix`, two spaces apart, on as many lines as `width` needs
+    (an item is never split: a value must not lose its sign or digits off-screen)."""
+    lines, line = [], prefix + (items[0] if items else "")
+    for item in items[1:]:
+        if len(line) + 2 + len(item) > width:
+            lines.append(line)
+            line = " " * len(prefix) + item
+        else:
+            line += "  " + item
+    return lines + [line]
+
+
+def screen_lines(target: str, info, session_id: str, watcher: Watcher, operator: Operator, typing: str | None, width: int = 80) -> list[str]:
     trained = "trained" if info.trained else "UNTRAINED: its motions and actions are meaningless"
     lines = [f"rth console | session {session_id} @ {target} | checkpoint {info.name} ({trained})", ""]
     e = watcher.latest
@@ -183,7 +196,7 @@ def screen_lines(target: str, info, session_id: str, watcher: Watcher, operator:
             f"task: {e.task}    episode: {e.episode_id or '-'}    {step}",
             f"predicted motion: {e.predicted_motion or '-'}",
             f"motion used:      {e.motion_used or '-'}{'   [CORRECTION]' if e.correction_active else ''}",
-            "action: " + "  ".join(f"{a.name} {a.value:+.3f}" for a in e.action),
+            *packed("action: ", [f"{a.name} {a.value:+.3f}" for a in e.action], width - 1),
         ]
     lines += ["", operator.status()]
     if typing is not None:
@@ -207,7 +220,7 @@ def run_ui(stdscr, client: RthClient, info, session_id: str, operator: Operator,
         operator.tick()
         stdscr.erase()
         height, width = stdscr.getmaxyx()
-        for y, line in enumerate(screen_lines(client.target, info, session_id, watcher, operator, typing)[: height - 1]):
+        for y, line in enumerate(screen_lines(client.target, info, session_id, watcher, operator, typing, width)[: height - 1]):
             try:
                 stdscr.addstr(y, 0, line[: width - 1])
             except curses.error:

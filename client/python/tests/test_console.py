@@ -26,13 +26,13 @@ ARROWS = {"A": "move arm forward", "B": "move arm backward", "C": "move arm righ
 class Terminal:
     """A program on a pty, with its output rendered into a screen."""
 
-    def __init__(self, args):
+    def __init__(self, args, cols=COLS):
         self.master, slave = pty.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, COLS, 0, 0))
-        env = {**os.environ, "TERM": "xterm", "LINES": str(ROWS), "COLUMNS": str(COLS)}
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", ROWS, cols, 0, 0))
+        env = {**os.environ, "TERM": "xterm", "LINES": str(ROWS), "COLUMNS": str(cols)}
         self.proc = subprocess.Popen(args, stdin=slave, stdout=slave, stderr=slave, env=env, close_fds=True)
         os.close(slave)
-        self.screen = pyte.Screen(COLS, ROWS)
+        self.screen = pyte.Screen(cols, ROWS)
         self.stream = pyte.ByteStream(self.screen)
         self.lock = threading.Lock()
         threading.Thread(target=self._pump, daemon=True).start()
@@ -80,8 +80,9 @@ def frame():
     env.close()
 
 
-def console(server, session, reask=30.0):
-    return Terminal([sys.executable, "-m", "rth_client.console", "--server", server.target, "--session", session, "--reask", str(reask)])
+def console(server, session, reask=30.0, cols=COLS):
+    args = [sys.executable, "-m", "rth_client.console", "--server", server.target, "--session", session, "--reask", str(reask)]
+    return Terminal(args, cols)
 
 
 def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server, frame):
@@ -201,3 +202,14 @@ def test_escape_sequences_decode_or_are_ignored():
     assert read_escape(keys(b"")) == ESC  # a lone Esc
     for unknown in (b"[1;5D", b"[15~", b"x", b"[", b"O", b"[12345678901234567890D", b"[\x01D"):
         assert read_escape(keys(unknown)) is None, unknown
+
+
+def test_an_80_column_terminal_shows_every_action_value(server, frame):
+    term = console(server, "py-narrow", cols=80)
+    try:
+        term.wait_for("waiting for the session's first step")
+        result = server.step(frame, TASK, session_id="py-narrow", episode_id="n0")
+        gripper = float(result.action[-1])  # the tabletop's last dimension
+        term.wait_for(f"gripper {gripper:+.3f}")
+    finally:
+        term.close()
