@@ -24,6 +24,8 @@ from rth_client.cli import friendly_errors, parser
 from .robot import RobotConfig, run_robot
 
 STEP_FIELDS = ["t_s", "client_ms", "queue_wait_ms", "model_ms", "batch_size"]
+# A fleet keeps up when it reaches this share of its target rate (robots x Hz).
+KEPT_UP_SHARE = 0.9
 
 
 def is_loopback(target: str) -> bool:
@@ -90,7 +92,9 @@ def run_fleet(k: int, base: RobotConfig, start_timeout_s: float = 120.0) -> dict
     return {"robots": k, "wall_s": wall, "steps": steps, "episodes": episodes, "errors": dict(errors)}
 
 
-def summarize(run: dict) -> dict:
+def summarize(run: dict, hz: float = 0.0) -> dict:
+    """The run's numbers; with `hz` > 0, also its target rate (robots x hz) and
+    whether the robots kept up with it."""
     steps = np.array(run["steps"], dtype=np.float64).reshape(-1, len(STEP_FIELDS))
 
     def pct(col, ps):
@@ -98,11 +102,15 @@ def summarize(run: dict) -> dict:
 
     episodes = run["episodes"]
     batch = steps[:, 4].astype(int) if len(steps) else np.array([], dtype=int)
+    rate = round(len(steps) / run["wall_s"], 2) if run["wall_s"] > 0 else 0.0
+    target = run["robots"] * hz if hz > 0 else None
     return {
         "robots": run["robots"],
         "steps": int(len(steps)),
         "wall_s": round(run["wall_s"], 2),
-        "steps_per_s": round(len(steps) / run["wall_s"], 2) if run["wall_s"] > 0 else 0.0,
+        "steps_per_s": rate,
+        "target_steps_per_s": target,
+        "kept_up": None if target is None else rate >= KEPT_UP_SHARE * target,
         "client_latency_ms": {**pct(1, (50, 95, 99)), "mean": float(steps[:, 1].mean()) if len(steps) else None},
         "server_queue_wait_ms": {**pct(2, (50, 95)), "mean": float(steps[:, 2].mean()) if len(steps) else None},
         "server_model_ms": pct(3, (50, 95)),
@@ -117,10 +125,29 @@ def summarize(run: dict) -> dict:
     }
 
 
+def rate_cell(s: dict) -> str:
+    if s.get("target_steps_per_s") is None:
+        return f"{s['steps_per_s']:.1f}"
+    share = 100 * s["steps_per_s"] / s["target_steps_per_s"]
+    mark = "" if s["kept_up"] else " **fell behind**"
+    return f"{s['steps_per_s']:.1f} of {s['target_steps_per_s']:g} ({share:.0f} %){mark}"
+
+
+def verdict(summaries: list[dict]) -> str:
+    """One line on whether every robot count kept its target rate."""
+    behind = [s for s in summaries if s.get("kept_up") is False]
+    if not any(s.get("target_steps_per_s") for s in summaries):
+        return "No target rate (--hz 0): robots stepped as fast as the server answered."
+    if not behind:
+        return f"Every robot count reached at least {KEPT_UP_SHARE:.0%} of its target rate."
+    parts = ", ".join(f"K={s['robots']} ({s['steps_per_s']:.1f} of {s['target_steps_per_s']:g} steps/s)" for s in behind)
+    return f"**Overloaded**: the robots fell behind their control rate at {parts}; the latencies there include waiting for the server."
+
+
 def table(summaries: list[dict]) -> str:
     rows = [
-        "| robots | steps | steps/s | p50 ms | p95 ms | p99 ms | queue p50 ms | queue p95 ms | mean batch | max batch | errors | episodes | success |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
+        "| robots | steps | steps/s (of target) | p50 ms | p95 ms | p99 ms | queue p50 ms | queue p95 ms | mean batch | max batch | errors | episodes | success |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     def f(d, key):
         return f"{d[key]:.1f}" if d.get(key) is not None else "n/a"
@@ -130,7 +157,7 @@ def table(summaries: list[dict]) -> str:
         errors = ", ".join(f"{k} {v}" for k, v in sorted(s["errors"].items())) or "none"
         success = "n/a" if s["success_rate"] is None else f"{100 * s['success_rate']:.0f}%"
         rows.append(
-            f"| {s['robots']} | {s['steps']} | {s['steps_per_s']:.1f} | {f(lat, 'p50')} | {f(lat, 'p95')} | {f(lat, 'p99')} |"
+            f"| {s['robots']} | {s['steps']} | {rate_cell(s)} | {f(lat, 'p50')} | {f(lat, 'p95')} | {f(lat, 'p99')} |"
             f" {f(q, 'p50')} | {f(q, 'p95')} | {f(b, 'mean')} | {b['max'] if b['max'] is not None else 'n/a'} | {errors} | {s['episodes']} | {success} |"
         )
     return "\n".join(rows)
@@ -217,8 +244,8 @@ def main(argv=None) -> int:
         print(f"K={k}: {k} robot(s) for up to {args.duration:.0f} s ...", file=sys.stderr, flush=True)
         run = run_fleet(k, base)
         runs.append(run)
-        summaries.append(summarize(run))
-        print(f"K={k}: {summaries[-1]['steps']} steps, {summaries[-1]['steps_per_s']} steps/s", file=sys.stderr, flush=True)
+        summaries.append(summarize(run, args.hz))
+        print(f"K={k}: {summaries[-1]['steps']} steps, {rate_cell(summaries[-1])} steps/s", file=sys.stderr, flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
     title = (
@@ -236,7 +263,7 @@ def main(argv=None) -> int:
     }
     (args.out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     plot(runs, args.out / "report.png", title)
-    md = f"{title}\n\n{table(summaries)}\n"
+    md = f"{title}\n\n{table(summaries)}\n\n{verdict(summaries)}\n"
     (args.out / "report.md").write_text(md)
     print(md)
     print(f"wrote {args.out / 'report.json'}, {args.out / 'report.png'}, {args.out / 'report.md'}", file=sys.stderr)

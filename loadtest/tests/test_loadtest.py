@@ -5,7 +5,7 @@ import json
 import pytest
 
 from rth_client.testing import free_port
-from rth_loadtest.main import RobotConfig, is_loopback, main, parse_robots, run_fleet, summarize
+from rth_loadtest.main import RobotConfig, is_loopback, main, parse_robots, run_fleet, summarize, table, verdict
 
 
 def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
@@ -42,3 +42,20 @@ def test_arguments_are_validated():
         parse_robots("0")
     with pytest.raises(SystemExit):
         main(["--server", "10.1.2.3:50051"])
+
+
+def fake_run(robots: int, steps: int, wall_s: float) -> dict:
+    rows = [[i / 10, 5.0, 1.0, 3.0, 2] for i in range(steps)]
+    return {"robots": robots, "wall_s": wall_s, "steps": rows, "episodes": [], "errors": {}}
+
+
+def test_a_fleet_below_its_target_rate_is_reported_as_behind():
+    kept = summarize(fake_run(1, 100, 10.0), hz=10)  # 10 of 10 steps/s
+    behind = summarize(fake_run(16, 599, 10.0), hz=10)  # 59.9 of 160
+    assert kept["kept_up"] is True and kept["target_steps_per_s"] == 10
+    assert behind["kept_up"] is False and behind["target_steps_per_s"] == 160
+    md = table([kept, behind])
+    assert "| 59.9 of 160 (37 %) **fell behind** |" in md and "| 10.0 of 10 (100 %) |" in md
+    assert "Overloaded" in verdict([kept, behind]) and "K=16 (59.9 of 160 steps/s)" in verdict([kept, behind])
+    assert "Every robot count" in verdict([kept])
+    assert "no target" in verdict([summarize(fake_run(1, 5, 1.0), hz=0)]).lower()
