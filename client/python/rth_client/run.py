@@ -101,6 +101,18 @@ def run_episode(
     return report
 
 
+def caption_lines(text: str, width_of, max_width: float) -> list[str]:
+    """`text` broken at spaces into lines no wider than `max_width` (a word wider
+    than that gets a line of its own)."""
+    lines: list[str] = []
+    for word in text.split():
+        if lines and width_of(f"{lines[-1]} {word}") <= max_width:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines or [""]
+
+
 class GifRecorder:
     """Front-camera frames, upscaled, with the motion in use written on them."""
 
@@ -109,13 +121,20 @@ class GifRecorder:
         self.frames = []
 
     def __call__(self, frame, result):
-        from PIL import Image, ImageDraw
+        from PIL import Image, ImageDraw, ImageFont
 
         img = Image.fromarray(frame).resize((self.size, self.size), Image.NEAREST)
         draw = ImageDraw.Draw(img)
-        draw.rectangle([0, self.size - 28, self.size, self.size], fill=(0, 0, 0))
-        draw.text((4, self.size - 26), f"{result.step_index}: {result.motion_used}", fill=(255, 255, 255))
-        draw.text((4, self.size - 13), "correction" if result.correction_active else "", fill=(255, 200, 0))
+        font = ImageFont.load_default(size=max(12, self.size // 18))
+        line_h = font.size + 3
+        caption = caption_lines(f"{result.step_index}: {result.motion_used}", lambda t: draw.textlength(t, font=font), self.size - 8)
+        if result.correction_active:
+            caption.append("(operator correction)")
+        top = self.size - line_h * len(caption) - 4
+        draw.rectangle([0, top, self.size, self.size], fill=(0, 0, 0))
+        for i, line in enumerate(caption):
+            colour = (255, 200, 0) if result.correction_active and i == len(caption) - 1 else (255, 255, 255)
+            draw.text((4, top + 2 + i * line_h), line, fill=colour, font=font)
         self.frames.append(img)
 
     def save(self, path, hz: float):

@@ -92,3 +92,14 @@ def test_the_run_command_reports_and_saves_a_gif(server, tmp_path, capsys):
     assert Image.open(tmp_path / "ep0.gif").n_frames == 3
     reports = json.loads(out.read_text())
     assert [r["steps"] for r in reports] == [3, 3]
+
+
+def test_gif_captions_break_between_words_and_fit_the_frame():
+    from rth_client.run import caption_lines
+
+    width = len  # one unit per character
+    lines = caption_lines("12: move arm down and right and close gripper", width, 20)
+    assert lines == ["12: move arm down", "and right and close", "gripper"]
+    assert all(width(line) <= 20 for line in lines)
+    assert " ".join(lines) == "12: move arm down and right and close gripper"
+    assert caption_lines("averyveryverylongword x", width, 5) == ["averyveryverylongword", "x"]
