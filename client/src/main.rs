@@ -249,7 +249,7 @@ async fn main() -> Result<()> {
                 .collect();
             println!(
                 "{}",
-                json!({"name": m.name, "trained": m.trained, "training": m.training, "action_space": dims, "image_size": m.image_size})
+                json!({"name": m.name, "trained": m.trained.unwrap_or(false), "training": m.training, "action_space": dims, "image_size": m.image_size})
             );
         }
     }

@@ -17,7 +17,7 @@ async fn client_round_trips() {
     let mut c = Client::connect(&format!("http://{}", server.grpc_addr), None)
         .await
         .unwrap();
-    assert!(c.model().await.unwrap().trained);
+    assert_eq!(c.model().await.unwrap().trained, Some(true));
     let r = c
         .step(StepArgs::new("cli", "pick the red cube", FRAME.to_vec()))
         .await

@@ -129,6 +129,9 @@ impl Dataset {
     pub fn open(root: impl AsRef<Path>) -> Result<Self> {
         let root = root.as_ref().to_path_buf();
         let info_path = root.join("meta/info.json");
+        if !root.is_dir() {
+            return Err(bad(&root, "no such directory"));
+        }
         if !info_path.is_file() {
             return Err(bad(
                 &info_path,

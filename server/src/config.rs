@@ -37,7 +37,8 @@ pub struct ServerConfig {
     /// Sessions idle longer than this are dropped, in seconds.
     #[arg(long, env = "RTH_SESSION_IDLE_SECS", default_value_t = 600)]
     pub session_idle_secs: u64,
-    /// Where corrected steps are recorded.
+    /// Where corrected steps are recorded; a relative path is taken from the
+    /// directory the server starts in (the log names the absolute path).
     #[arg(long, env = "RTH_CORRECTIONS", default_value = "corrections.rthc")]
     pub corrections: PathBuf,
     /// Accept corrections that the motion grammar cannot parse (free text).

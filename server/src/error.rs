@@ -30,6 +30,19 @@ pub enum ServeError {
     Internal(String),
 }
 
+/// Every value of the `code` label of `rth_errors_total`.
+pub const CODE_NAMES: &[&str] = &[
+    "invalid_argument",
+    "not_found",
+    "unauthenticated",
+    "resource_exhausted",
+    "deadline_exceeded",
+    "unavailable",
+    "unsupported_media_type",
+    "payload_too_large",
+    "internal",
+];
+
 impl ServeError {
     pub fn invalid(field: &'static str, message: impl Into<String>) -> Self {
         ServeError::InvalidArgument {
@@ -49,7 +62,7 @@ impl ServeError {
         }
     }
 
-    fn code_name(&self) -> &'static str {
+    pub fn code_name(&self) -> &'static str {
         match self {
             ServeError::InvalidArgument { .. } => "invalid_argument",
             ServeError::NotFound(_) => "not_found",
@@ -122,5 +135,27 @@ impl IntoResponse for ServeError {
             }
         }
         response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_error_code_is_registered_at_start_up() {
+        let errors = [
+            ServeError::invalid("task", "x"),
+            ServeError::NotFound("x".into()),
+            ServeError::Unauthenticated,
+            ServeError::Overloaded { retry_after_ms: 1 },
+            ServeError::DeadlineExceeded,
+            ServeError::Unavailable("x".into()),
+            ServeError::UnsupportedMediaType("x".into()),
+            ServeError::PayloadTooLarge("x".into()),
+            ServeError::Internal("x".into()),
+        ];
+        let names: Vec<&str> = errors.iter().map(ServeError::code_name).collect();
+        assert_eq!(names, CODE_NAMES);
     }
 }

@@ -168,7 +168,7 @@ fn session_event(e: SessionEvent) -> pb::SessionEvent {
 fn model_info(v: ModelView) -> pb::ModelInfo {
     pb::ModelInfo {
         name: v.name,
-        trained: v.trained,
+        trained: Some(v.trained),
         training: v.training,
         action_space: v
             .action_space

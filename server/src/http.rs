@@ -49,7 +49,7 @@ pub fn router(app: Arc<AppState>, metrics: PrometheusHandle) -> Router {
         .route("/v1/sessions/{id}/events", get(events))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
     Router::new()
-        .route("/healthz", get(|| async { "ok" }))
+        .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi))
@@ -72,9 +72,9 @@ async fn require_token(State(s): State<HttpState>, request: Request, next: Next)
 
 async fn readyz(State(s): State<HttpState>) -> Response {
     if s.app.engine.is_ready() {
-        (StatusCode::OK, "ready").into_response()
+        (StatusCode::OK, "ready\n").into_response()
     } else {
-        (StatusCode::SERVICE_UNAVAILABLE, "warming up").into_response()
+        (StatusCode::SERVICE_UNAVAILABLE, "warming up\n").into_response()
     }
 }
 

@@ -37,9 +37,32 @@ pub fn install() -> PrometheusHandle {
                 .install_recorder()
                 .expect("no other metrics recorder is installed");
             describe();
+            register_at_zero();
             handle
         })
         .clone()
+}
+
+/// Counters appear in `/metrics` from start-up, at zero with their usual
+/// labels, so a dashboard or an alert on them never sees "no data".
+fn register_at_zero() {
+    for name in [
+        CORRECTIONS,
+        DECODED_TOKENS,
+        DROPPED_EXPIRED,
+        REJECTED_OVERLOAD,
+    ] {
+        metrics::counter!(name).absolute(0);
+    }
+    for code in crate::error::CODE_NAMES {
+        metrics::counter!(ERRORS, "code" => *code).absolute(0);
+    }
+    for reason in ["full", "wait_expired", "idle", "joined"] {
+        metrics::counter!(BATCH_DECISIONS, "reason" => reason).absolute(0);
+    }
+    for mode in crate::validation::MODE_NAMES {
+        metrics::counter!(MODEL_ROUNDS, "mode" => *mode).absolute(0);
+    }
 }
 
 fn describe() {

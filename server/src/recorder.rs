@@ -47,9 +47,10 @@ impl CorrectionRecorder {
             file.write_all(MAGIC)?;
         }
         file.sync_all()?;
+        let shown = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
         tracing::info!(
             "recording corrections to {} ({} so far)",
-            path.display(),
+            shown.display(),
             log.records.len()
         );
         Ok(Self {

@@ -57,6 +57,9 @@ impl FrameInput {
     }
 }
 
+/// Every mode's [`Mode::name`].
+pub const MODE_NAMES: &[&str] = &["async", "sync", "fixed_frequency", "flat"];
+
 /// How a step uses the two queries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
@@ -234,6 +237,13 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mode_names_lists_every_mode() {
+        let modes = [Mode::Async, Mode::Sync, Mode::FixedFrequency(2), Mode::Flat];
+        let names: Vec<&str> = modes.iter().map(|m| m.name()).collect();
+        assert_eq!(names, MODE_NAMES);
+    }
 
     #[test]
     fn ids_and_tasks_are_bounded() {

@@ -75,8 +75,9 @@ async fn grpc_step_stream_model_and_label() {
         .await
         .unwrap()
         .into_inner();
-    assert!(
+    assert_eq!(
         model.trained,
+        Some(true),
         "the embedded default checkpoint is the trained one"
     );
     assert_eq!(model.name, "rth-tabletop");
@@ -342,14 +343,11 @@ fn metrics_value_present(text: &str, name: &str) -> bool {
 async fn http_steps_corrections_and_info() {
     let t = TestServer::start(|_| {}).await;
     let http = reqwest::Client::new();
-    assert_eq!(
-        http.get(t.url("/healthz")).send().await.unwrap().status(),
-        200
-    );
-    assert_eq!(
-        http.get(t.url("/readyz")).send().await.unwrap().status(),
-        200
-    );
+    for (path, body) in [("/healthz", "ok\n"), ("/readyz", "ready\n")] {
+        let r = http.get(t.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.text().await.unwrap(), body, "{path}");
+    }
     let model: serde_json::Value = http
         .get(t.url("/v1/model"))
         .send()

@@ -40,8 +40,9 @@ enum Command {
         action_space: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, default_value = "rth-tiny-untrained")]
-        name: String,
+        /// Checkpoint name (default: rth-PRESET-untrained, with -seedSEED for a seed other than 0).
+        #[arg(long)]
+        name: Option<String>,
         /// Weight storage type: f32 or f16 (weights load as f32 either way).
         #[arg(long, default_value = "f16")]
         dtype: String,
@@ -216,6 +217,10 @@ fn main() -> Result<()> {
                 "f16" => DType::F16,
                 other => bail!("unknown dtype {other:?}; use f32 or f16"),
             };
+            let name = name.unwrap_or_else(|| match seed {
+                0 => format!("rth-{preset}-untrained"),
+                _ => format!("rth-{preset}-untrained-seed{seed}"),
+            });
             let cfg = init_checkpoint(
                 &out,
                 &InitOptions {
@@ -281,6 +286,13 @@ fn main() -> Result<()> {
                 "steps": steps,
             });
             println!("{}", serde_json::to_string_pretty(&out)?);
+            eprintln!(
+                "valid: {} episodes ({} successful), {} frames, {} tasks",
+                summary.episodes,
+                summary.successful_episodes,
+                summary.frames,
+                summary.tasks.len()
+            );
         }
         Command::Parse { phrase } => {
             let motion = LanguageMotion::parse(&phrase)?;
