@@ -25,6 +25,14 @@ PUSH_Z = 0.07
 KNOCK_Z = 0.11
 
 
+def even_step(delta: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """The next step of the way `delta`, split into equal steps within `limit`.
+    Clipping instead would end on a sliver of a step that the labeler calls
+    "stop", and a policy trained on that learns to stop in mid-task."""
+    n = max(1, int(np.ceil(np.max(np.abs(delta) / limit) - 1e-9)))
+    return delta / n
+
+
 def _toward(env: TabletopEnv, target, grip: float = HOLD, tol: float = 0.004, speed: float = 1.0):
     """Actions that move the hand to `target` at `speed` times the speed limit, then stop."""
     limit = speed * ACTION_HIGH[1:4]
@@ -32,8 +40,7 @@ def _toward(env: TabletopEnv, target, grip: float = HOLD, tol: float = 0.004, sp
         delta = np.asarray(target) - env.hand_pos
         if np.linalg.norm(delta) <= tol:
             return
-        step = np.clip(delta, -limit, limit)
-        yield np.array([0, *step, 0, 0, 0, grip])
+        yield np.array([0, *even_step(delta, limit), 0, 0, 0, grip])
 
 
 def _hold(grip: float, n: int):
@@ -154,7 +161,7 @@ TOL = 0.004
 
 def _move(env: TabletopEnv, target, grip: float = HOLD, speed: float = 1.0) -> np.ndarray:
     limit = speed * ACTION_HIGH[1:4]
-    step = np.clip(np.asarray(target, dtype=np.float64) - env.hand_pos, -limit, limit)
+    step = even_step(np.asarray(target, dtype=np.float64) - env.hand_pos, limit)
     return np.array([0, *step, 0, 0, 0, grip])
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rth_client.experts import run_expert
+from rth_client.experts import even_step, run_expert
 from rth_client.sim import ACTION_NAMES, TASKS, TabletopEnv
 
 
@@ -134,3 +134,23 @@ def test_the_reactive_expert_recovers_from_a_detour(env):
         if a[0] >= 0.5:
             break
     assert env.success()
+
+
+def test_even_steps_split_the_way_without_a_final_sliver():
+    limit = np.array([0.05, 0.05, 0.05])
+    delta = np.array([0.153, -0.02, 0.0])
+    step = even_step(delta, limit)
+    assert np.allclose(step * 4, delta) and np.all(np.abs(step) <= limit)
+    assert np.allclose(even_step(np.array([0.01, 0, 0]), limit), [0.01, 0, 0])
+
+
+# What the labeler calls a motion: some dimension at >= 20 % of its scale.
+LABELER_SCALE = np.array([0.05, 0.05, 0.05, 0.25, 0.25, 0.25, 1.0])
+
+
+@pytest.mark.parametrize("task", ["pick the red cube", "place the red cube on the plate"])
+def test_expert_demonstrations_never_stop_in_mid_task(env, task):
+    for seed in range(3):
+        ep = run_expert(env, task, seed)
+        slivers = [a for a in ep.actions[:-1] if not np.any(np.abs(a[1:]) / LABELER_SCALE >= 0.2)]
+        assert ep.success and not slivers, (seed, slivers)
