@@ -31,12 +31,17 @@ fi
 echo "== pip install client/python[test] loadtest[test]"
 .venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]"
 
-echo "== cargo fmt --check"
-cargo fmt --all -- --check
-echo "== cargo clippy"
-cargo clippy --workspace --all-targets -- -D warnings
-echo "== cargo test"
-cargo test --workspace
-echo "== pytest"
-cargo build --workspace --bins  # the Python tests start target/debug/rth-server and run rth-models
-MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests
+# Each stage prints how long it took, so a slow stage is easy to spot.
+stage() {
+  local name=$1 started=$SECONDS
+  shift
+  echo "== $name"
+  "$@"
+  echo "== $name: $((SECONDS - started)) s"
+}
+stage "cargo fmt --check" cargo fmt --all -- --check
+stage "cargo clippy" cargo clippy --workspace --all-targets -- -D warnings
+# Also builds target/debug/rth-server, rth-models and rth-client (cargo builds a
+# package's binaries for its integration tests), which the Python tests run.
+stage "cargo test" cargo test --workspace
+stage "pytest" env MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests

@@ -177,6 +177,17 @@ pub struct TrainingRun {
     pub train_episodes: usize,
     pub val_episodes: usize,
     pub wall_seconds: f64,
+    /// The trained checkpoint this run started from (`rth-models train --init`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initialized_from: Option<Box<ParentCheckpoint>>,
+}
+
+/// A checkpoint a training run started from, with the record of how it was trained.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ParentCheckpoint {
+    pub path: String,
+    pub name: String,
+    pub training_run: Option<TrainingRun>,
 }
 
 /// One dataset a checkpoint was trained on.

@@ -172,8 +172,57 @@ mod runs {
             // The fixture's two episodes are cut short, so neither succeeded.
             include_failed: true,
             resume: false,
+            init: None,
             command: "test".into(),
         }
+    }
+
+    #[test]
+    fn a_run_can_start_from_a_trained_checkpoint_and_records_it() {
+        let parent = tempfile::tempdir().unwrap();
+        train(
+            options(parent.path(), 4, false),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let parent_best = parent.path().join(BEST_DIR);
+        let child = tempfile::tempdir().unwrap();
+        train(
+            TrainOptions {
+                init: Some(parent_best.clone()),
+                ..options(child.path(), 4, false)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let log = read_log(&child.path().join(LOG_FILE)).unwrap();
+        let first_parent = read_log(&parent.path().join(LOG_FILE)).unwrap()[0].loss;
+        assert!(
+            log[0].loss < first_parent,
+            "fine-tuning starts from the trained weights: {} vs {first_parent}",
+            log[0].loss
+        );
+        let child_policy = load_policy_dir(&child.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        let run = child_policy.config.training_run.unwrap();
+        let from = run.initialized_from.expect("the parent is recorded");
+        assert_eq!(from.path, parent_best.display().to_string());
+        assert_eq!(from.training_run.unwrap().steps, 4);
+
+        let untrained =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("checkpoints/rth-tiny-untrained");
+        let err = train(
+            TrainOptions {
+                init: Some(untrained),
+                ..options(tempfile::tempdir().unwrap().path(), 4, false)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("untrained"), "{err}");
     }
 
     fn mean(xs: &[f64]) -> f64 {

@@ -22,7 +22,7 @@ def server_binary() -> Path:
     """$RTH_SERVER_BIN, else the repository's debug build (what test.sh builds)."""
     binary = Path(os.environ.get("RTH_SERVER_BIN", repo_root() / "target" / "debug" / "rth-server"))
     if not binary.is_file():
-        raise FileNotFoundError(f"{binary} is missing: build it with `cargo build --workspace --bins` (test.sh does)")
+        raise FileNotFoundError(f"{binary} is missing: build it with `cargo build --workspace --bins` (or run ./test.sh, whose cargo test builds it)")
     return binary
 
 

@@ -19,5 +19,5 @@ def server(tmp_path_factory):
 def rth_models_bin() -> Path:
     binary = Path(os.environ.get("RTH_MODELS_BIN", repo_root() / "target" / "debug" / "rth-models"))
     if not binary.is_file():
-        pytest.fail(f"{binary} is missing: build it with `cargo build --workspace --bins` (test.sh does)")
+        pytest.fail(f"{binary} is missing: build it with `cargo build --workspace --bins` (or run ./test.sh, whose cargo test builds it)")
     return binary

@@ -185,6 +185,10 @@ struct TrainArgs {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Fine-tune: start from this trained checkpoint's weights and mean frame
+    /// (fresh optimizer and schedule); its record goes into the new config.
+    #[arg(long)]
+    init: Option<PathBuf>,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
 }

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{
     fresh_config, load_with_kernels, seeded_weights, write_checkpoint, CheckpointFiles, InitOptions,
 };
-use crate::config::{CheckpointConfig, TrainingRun};
+use crate::config::{CheckpointConfig, ParentCheckpoint, TrainingRun};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
 use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN};
@@ -73,6 +73,9 @@ pub struct TrainOptions {
     /// Train on failed episodes too (only for tiny test datasets).
     pub include_failed: bool,
     pub resume: bool,
+    /// Start from this trained checkpoint's weights, mean frame, architecture
+    /// and tokenizer (fine-tuning), with a fresh optimizer and schedule.
+    pub init: Option<PathBuf>,
     /// The command line, recorded in the checkpoint's config.
     pub command: String,
 }
@@ -135,6 +138,7 @@ pub struct TrainOutcome {
 struct Trainer {
     opts: TrainOptions,
     config: CheckpointConfig,
+    parent: Option<Box<ParentCheckpoint>>,
     tokenizer_json: String,
     varmap: VarMap,
     train_model: RthModel,
@@ -156,6 +160,7 @@ impl Trainer {
         weights: HashMap<String, Tensor>,
         config: CheckpointConfig,
         tokenizer_json: String,
+        parent: Option<Box<ParentCheckpoint>>,
     ) -> Result<Self> {
         let varmap = VarMap::new();
         {
@@ -195,6 +200,7 @@ impl Trainer {
         Ok(Self {
             opts,
             config,
+            parent,
             tokenizer_json,
             varmap,
             train_model,
@@ -363,6 +369,7 @@ impl Trainer {
             train_episodes: split.0,
             val_episodes: split.1,
             wall_seconds: state.elapsed_secs,
+            initialized_from: self.parent.clone(),
         });
         config
     }
@@ -391,6 +398,18 @@ fn replace_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()
 }
 
 /// `last/`, or `last.old/` if a save was cut off between its two renames.
+/// A checkpoint directory's config, weights (as stored) and `tokenizer.json`.
+fn read_checkpoint(dir: &Path) -> Result<(CheckpointConfig, HashMap<String, Tensor>, String)> {
+    let files = CheckpointFiles::read_dir(dir)?;
+    let config = CheckpointConfig::from_json(
+        std::str::from_utf8(&files.config)
+            .map_err(|_| ModelError::InvalidConfig("config.json is not UTF-8".into()))?,
+    )?;
+    let weights = candle_core::safetensors::load_buffer(&files.weights, &Device::Cpu)?;
+    let tokenizer_json = String::from_utf8_lossy(&files.tokenizer).into_owned();
+    Ok((config, weights, tokenizer_json))
+}
+
 fn resumable_dir(out: &Path) -> Option<PathBuf> {
     let last = out.join(LAST_DIR);
     let old = last.with_extension("old");
@@ -450,25 +469,54 @@ pub fn train(
         None
     };
 
-    let (mut trainer, mut state) = match &resume_from {
-        Some(dir) => {
-            let files = CheckpointFiles::read_dir(dir)?;
-            let config = CheckpointConfig::from_json(
-                std::str::from_utf8(&files.config)
-                    .map_err(|_| ModelError::InvalidConfig("config.json is not UTF-8".into()))?,
-            )?;
-            let weights = candle_core::safetensors::load_buffer(&files.weights, &Device::Cpu)?;
-            let tokenizer_json = String::from_utf8_lossy(&files.tokenizer).into_owned();
+    let fresh_state = RunState {
+        step: 0,
+        best_step: 0,
+        best_val_action_mse: f64::INFINITY,
+        elapsed_secs: 0.0,
+    };
+    // Whether the weights already hold the mean frame (else it is computed below).
+    let (mut trainer, mut state, has_pixel_mean) = match (&resume_from, &opts.init) {
+        (Some(dir), _) => {
+            let (config, weights, tokenizer_json) = read_checkpoint(dir)?;
+            let parent = config
+                .training_run
+                .as_ref()
+                .and_then(|r| r.initialized_from.clone());
             let state: RunState = serde_json::from_str(
                 &std::fs::read_to_string(dir.join(STATE_FILE)).map_err(io_err(dir))?,
             )
             .map_err(|e| ModelError::Checkpoint(format!("{STATE_FILE}: {e}")))?;
-            let mut trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json)?;
+            let mut trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
             let moments = candle_core::safetensors::load(dir.join(OPTIMIZER_FILE), &Device::Cpu)?;
             trainer.optimizer.load_state(&moments, state.step)?;
-            (trainer, state)
+            (trainer, state, true)
         }
-        None => {
+        (None, Some(dir)) => {
+            let (config, mut weights, tokenizer_json) = read_checkpoint(dir)?;
+            if !config.trained {
+                return Err(ModelError::Checkpoint(format!(
+                    "--init {}: the checkpoint is untrained; leave --init out to train from scratch",
+                    dir.display()
+                )));
+            }
+            let parent = Some(Box::new(ParentCheckpoint {
+                path: dir.display().to_string(),
+                name: config.name.clone(),
+                training_run: config.training_run.clone(),
+            }));
+            let has_mean = weights.contains_key(PIXEL_MEAN);
+            if !has_mean {
+                let size = config.architecture.image_size;
+                weights.insert(
+                    PIXEL_MEAN.to_string(),
+                    Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?,
+                );
+            }
+            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
+            (trainer, fresh_state, has_mean)
+        }
+        (None, None) => {
             let (config, tokenizer_json) = fresh_config(&InitOptions {
                 name: opts.name.clone(),
                 preset: opts.preset.clone(),
@@ -483,14 +531,8 @@ pub fn train(
                 PIXEL_MEAN.to_string(),
                 Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?,
             );
-            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json)?;
-            let state = RunState {
-                step: 0,
-                best_step: 0,
-                best_val_action_mse: f64::INFINITY,
-                elapsed_secs: 0.0,
-            };
-            (trainer, state)
+            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, None)?;
+            (trainer, fresh_state, false)
         }
     };
 
@@ -507,7 +549,7 @@ pub fn train(
             val_idx.len()
         )));
     }
-    if resume_from.is_none() {
+    if !has_pixel_mean {
         trainer.set_pixel_mean(&examples.mean_pixels(
             &train_idx,
             &trainer.config.image,

@@ -69,6 +69,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         },
         include_failed: args.include_failed,
         resume: args.resume,
+        init: args.init.clone(),
         command: std::env::args()
             .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
             .collect::<Vec<_>>()
