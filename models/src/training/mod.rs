@@ -398,6 +398,17 @@ fn replace_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()
 }
 
 /// `last/`, or `last.old/` if a save was cut off between its two renames.
+/// Gives `weights` a mean frame (zeros, set from the training frames once they
+/// are loaded) unless they have one; returns whether they had.
+fn ensure_pixel_mean(weights: &mut HashMap<String, Tensor>, size: usize) -> Result<bool> {
+    if weights.contains_key(PIXEL_MEAN) {
+        return Ok(true);
+    }
+    let zeros = Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?;
+    weights.insert(PIXEL_MEAN.to_string(), zeros);
+    Ok(false)
+}
+
 /// A checkpoint directory's config, weights (as stored) and `tokenizer.json`.
 fn read_checkpoint(dir: &Path) -> Result<(CheckpointConfig, HashMap<String, Tensor>, String)> {
     let files = CheckpointFiles::read_dir(dir)?;
@@ -505,14 +516,7 @@ pub fn train(
                 name: config.name.clone(),
                 training_run: config.training_run.clone(),
             }));
-            let has_mean = weights.contains_key(PIXEL_MEAN);
-            if !has_mean {
-                let size = config.architecture.image_size;
-                weights.insert(
-                    PIXEL_MEAN.to_string(),
-                    Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?,
-                );
-            }
+            let has_mean = ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
             (trainer, fresh_state, has_mean)
         }
@@ -525,12 +529,7 @@ pub fn train(
                 storage: DType::F32,
             })?;
             let mut weights = seeded_weights(&config.architecture, opts.seed)?;
-            let size = config.architecture.image_size;
-            // Set from the training frames once they are loaded.
-            weights.insert(
-                PIXEL_MEAN.to_string(),
-                Tensor::zeros((1, 3, size, size), DType::F32, &Device::Cpu)?,
-            );
+            ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, None)?;
             (trainer, fresh_state, false)
         }
