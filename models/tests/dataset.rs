@@ -139,3 +139,50 @@ fn a_truncated_or_foreign_parquet_file_is_an_error_not_a_panic() {
         "{err}"
     );
 }
+
+#[test]
+fn a_missing_folder_is_named_as_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = open_and_validate_error(&dir.path().join("no-such-dataset"));
+    assert!(err.contains("no such directory"), "{err}");
+}
+
+/// The `rth-models` command line on datasets and `init`.
+#[test]
+fn the_cli_prints_a_verdict_and_names_new_checkpoints_after_preset_and_seed() {
+    let bin = env!("CARGO_BIN_EXE_rth-models");
+    let out = std::process::Command::new(bin)
+        .arg("dataset")
+        .arg(fixture())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("valid: 2 episodes (0 successful)"),
+        "{stderr}"
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    for (seed, name) in [
+        ("0", "rth-tiny-untrained"),
+        ("3", "rth-tiny-untrained-seed3"),
+    ] {
+        let ckpt = dir.path().join(seed);
+        let out = std::process::Command::new(bin)
+            .args(["init", "--preset", "tiny", "--seed", seed, "--out"])
+            .arg(&ckpt)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let config = std::fs::read_to_string(ckpt.join("config.json")).unwrap();
+        assert!(
+            config.contains(&format!("\"name\": \"{name}\"")),
+            "{config}"
+        );
+    }
+}
