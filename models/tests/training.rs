@@ -205,6 +205,14 @@ mod runs {
             log[0].loss
         );
         let child_policy = load_policy_dir(&child.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        assert!(
+            child_policy
+                .config
+                .training
+                .contains("fine-tuned from test-run"),
+            "{}",
+            child_policy.config.training
+        );
         let run = child_policy.config.training_run.unwrap();
         let from = run.initialized_from.expect("the parent is recorded");
         assert_eq!(from.path, parent_best.display().to_string());

@@ -350,8 +350,12 @@ impl Trainer {
         let mut config = self.config.clone();
         config.name = self.opts.name.clone();
         config.trained = true;
+        let from = match &self.parent {
+            Some(parent) => format!(", fine-tuned from {} ({})", parent.name, parent.path),
+            None => String::new(),
+        };
         config.training = format!(
-            "TRAINED by `rth-models train` ({objective}) on {} scripted-expert steps of the MuJoCo tabletop; weights of step {} of {}",
+            "TRAINED by `rth-models train` ({objective}) on {} scripted-expert steps of the MuJoCo tabletop{from}; weights of step {} of {}",
             examples.all.len(),
             state.best_step,
             self.opts.steps
