@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import friendly_errors, parser
+from .cli import UsageError, friendly_errors, parser
 from .binaries import find_binary
-from .experts import run_expert
+from .experts import Perturbation, run_expert, run_reactive_expert
 from .sim import ACTION_NAMES, CONTROL_HZ, TASKS, TabletopEnv
 
 FORMAT = "rth-dataset/1"
@@ -127,6 +127,18 @@ def _write_atomically(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+EXPERTS = {
+    "scripted": "scripted experts (rth_client.experts)",
+    "reactive": "reactive experts (rth_client.experts.expert_action_now)",
+}
+
+
+def _perturbation_note(p: Perturbation) -> str:
+    if p == Perturbation():
+        return ""
+    return f", executed actions perturbed (x/y/z noise {p.scale} x speed limit on {p.prob:.0%} of steps; recorded actions are the expert's)"
+
+
 def collect(
     root: Path,
     labeler,
@@ -137,8 +149,12 @@ def collect(
     max_steps: int = 80,
     overwrite: bool = False,
     progress: bool = True,
+    expert: str = "scripted",
+    perturbation: Perturbation = Perturbation(),
 ) -> dict:
-    """Records `episodes_per_task` expert episodes of each task; returns meta/info.json's content."""
+    """Records `episodes_per_task` expert episodes of each task; returns meta/info.json's content.
+    `expert` is "scripted" (waypoint generators) or "reactive" (a function of the
+    current state, which alone can be perturbed)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm import tqdm
@@ -148,6 +164,10 @@ def collect(
         raise ValueError(f"tasks: unknown {unknown}; known: {sorted(TASKS)}")
     if episodes_per_task < 1 or chunk_episodes < 1:
         raise ValueError("episodes_per_task and chunk_episodes must be at least 1")
+    if expert not in EXPERTS:
+        raise ValueError(f"expert: unknown {expert!r}; known: {sorted(EXPERTS)}")
+    if expert == "scripted" and perturbation != Perturbation():
+        raise ValueError("perturbation: only the reactive expert recovers from perturbed actions")
     if labeler.action_names != ACTION_NAMES:
         raise ValueError(f"the labeler's action space {labeler.action_names} is not the simulator's {ACTION_NAMES}")
     root = Path(root)
@@ -173,7 +193,10 @@ def collect(
 
     bar = tqdm(total=len(jobs), desc="collecting", unit="ep", disable=not progress)
     for index, (task, ep_seed) in enumerate(jobs):
-        ep = run_expert(env, task, ep_seed, max_steps=max_steps)
+        if expert == "reactive":
+            ep = run_reactive_expert(env, task, ep_seed, max_steps=max_steps, perturbation=perturbation)
+        else:
+            ep = run_expert(env, task, ep_seed, max_steps=max_steps)
         motions = labeler.label(ep.actions)
         pending.append(_frames_table(index, ep, motions))
         episodes.append({"episode_index": index, "task": task, "seed": ep_seed, "length": len(ep.actions), "success": bool(ep.success), "chunk": len(chunks)})
@@ -199,7 +222,7 @@ def collect(
         "total_episodes": len(episodes),
         "total_frames": total_frames,
         "chunks": chunks,
-        "source": "scripted experts (rth_client.experts)",
+        "source": EXPERTS[expert] + _perturbation_note(perturbation),
         "labeler": labeler.description,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
@@ -256,7 +279,16 @@ def main(argv=None) -> int:
     ap.add_argument("--server", help="label with this server's Label call (host:port) instead of `rth-models label`")
     ap.add_argument("--checkpoint", help="checkpoint directory for `rth-models label` (default: the committed one)")
     ap.add_argument("--overwrite", action="store_true", help="replace what --out holds")
+    ap.add_argument("--expert", choices=sorted(EXPERTS), default="scripted", help="which experts demonstrate")
+    ap.add_argument("--perturb-scale", type=float, default=0.0, help="reactive expert: noise on executed x/y/z moves, in speed limits")
+    ap.add_argument("--perturb-prob", type=float, default=0.0, help="reactive expert: share of steps perturbed")
     args = ap.parse_args(argv)
+    try:
+        perturbation = Perturbation(scale=args.perturb_scale, prob=args.perturb_prob)
+    except ValueError as e:
+        raise UsageError(f"--perturb-scale/--perturb-prob: {e}") from None
+    if args.expert == "scripted" and perturbation != Perturbation():
+        raise UsageError("--perturb-scale/--perturb-prob need --expert reactive: only it recovers from perturbed actions")
     labeler = ServerLabeler(args.server) if args.server else CliLabeler(checkpoint=args.checkpoint)
     try:
         info = collect(
@@ -268,6 +300,8 @@ def main(argv=None) -> int:
             chunk_episodes=args.chunk_episodes,
             max_steps=args.max_steps,
             overwrite=args.overwrite,
+            expert=args.expert,
+            perturbation=perturbation,
         )
     finally:
         labeler.close()

@@ -255,12 +255,43 @@ def expert_action_now(env: TabletopEnv) -> np.ndarray:
     raise AssertionError(kind)
 
 
-def run_reactive_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80) -> bool:
-    """One episode driven by `expert_action_now` alone; returns success."""
-    env.reset(task, seed)
-    for _ in range(max_steps):
+@dataclass(frozen=True)
+class Perturbation:
+    """DART-style noise on the executed actions of a demonstration: on a random
+    `prob` share of steps, the hand's x/y/z move gets Gaussian noise of `scale`
+    times the speed limit. The recorded action stays the expert's own, so the
+    data shows how to recover from where an imperfect policy ends up."""
+
+    scale: float = 0.0
+    prob: float = 0.0
+
+    def __post_init__(self):
+        if not (self.scale >= 0 and np.isfinite(self.scale)):
+            raise ValueError(f"perturbation scale must be a finite number >= 0, got {self.scale}")
+        if not 0 <= self.prob <= 1:
+            raise ValueError(f"perturbation prob must be within 0..1, got {self.prob}")
+
+    def apply(self, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.scale == 0 or self.prob == 0 or action[0] >= 0.5 or rng.random() >= self.prob:
+            return action
+        executed = action.copy()
+        executed[1:4] += rng.normal(0.0, self.scale, 3) * ACTION_HIGH[1:4]
+        return executed
+
+
+def run_reactive_expert(
+    env: TabletopEnv, task: str, seed: int, max_steps: int = 80, perturbation: Perturbation = Perturbation()
+) -> ExpertEpisode:
+    """One episode driven by `expert_action_now`, optionally perturbed (the
+    noise is seeded by the episode's seed, so a dataset is reproducible)."""
+    rng = np.random.default_rng([seed, 0x5EED])
+    frames = [env.reset(task, seed)]
+    states, actions = [], []
+    while len(actions) < max_steps:
         a = expert_action_now(env)
-        env.step(a)
+        states.append(env.proprio())
+        actions.append(a)
+        frames.append(env.step(perturbation.apply(a, rng)))
         if a[0] >= 0.5:
             break
-    return bool(env.success())
+    return ExpertEpisode(task, seed, env.success(), actions, frames, states)

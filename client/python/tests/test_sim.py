@@ -118,8 +118,34 @@ def test_the_wrist_camera_looks_down_between_the_fingers(env):
 def test_reactive_experts_do_the_task_from_the_current_state(env, task):
     from rth_client.experts import run_reactive_expert
 
-    wins = sum(run_reactive_expert(env, task, seed) for seed in range(5))
+    wins = sum(run_reactive_expert(env, task, seed).success for seed in range(5))
     assert wins >= 4, f"{task}: the reactive expert succeeded {wins}/5"
+
+
+def test_a_perturbed_expert_records_its_own_actions_and_recovers(env):
+    from rth_client.experts import Perturbation, expert_action_now, run_reactive_expert
+
+    task = "pick the red cube"
+    noise = Perturbation(scale=0.5, prob=0.2)
+    clean = [run_reactive_expert(env, task, seed) for seed in range(5)]
+    perturbed = [run_reactive_expert(env, task, seed, perturbation=noise) for seed in range(5)]
+    assert sum(ep.success for ep in perturbed) >= 4, "the expert recovers from the noise it is given"
+    assert sum(len(ep.actions) for ep in perturbed) > sum(len(ep.actions) for ep in clean), "recovering takes steps"
+    noisy = perturbed[0]
+    # What is recorded is the expert's clean action, never the noisy one executed.
+    env.reset(task, 0)
+    assert np.allclose(noisy.actions[0], expert_action_now(env))
+    assert all(np.abs(a[1:4]).max() <= 0.05 + 1e-9 for a in noisy.actions)
+    again = run_reactive_expert(env, task, 0, perturbation=noise)
+    assert [a.tolist() for a in again.actions] == [a.tolist() for a in noisy.actions], "seeded by the episode"
+
+
+@pytest.mark.parametrize("scale, prob", [(-1.0, 0.5), (float("nan"), 0.5), (0.5, 1.5)])
+def test_a_perturbation_out_of_range_is_refused(scale, prob):
+    from rth_client.experts import Perturbation
+
+    with pytest.raises(ValueError, match="perturbation"):
+        Perturbation(scale=scale, prob=prob)
 
 
 def test_the_reactive_expert_recovers_from_a_detour(env):
