@@ -98,3 +98,25 @@ def test_overwrite_leaves_no_chunk_of_the_old_dataset(tmp_path, rth_models_bin):
         labeler.close()
     assert sorted(p.name for p in (root / "data").iterdir()) == ["chunk-000.parquet"]
     assert info["total_episodes"] == 1 and len(dataset.read(root).episodes) == 1
+
+
+def test_a_perturbed_reactive_collection_records_the_experts_actions(tmp_path, rth_models_bin):
+    from rth_client.experts import Perturbation, run_reactive_expert
+
+    noise = Perturbation(scale=0.5, prob=0.2)
+    labeler = dataset.CliLabeler(binary=rth_models_bin)
+    try:
+        info = dataset.collect(tmp_path / "noisy", labeler, TASKS[:1], 2, seed=5, expert="reactive", perturbation=noise, progress=False)
+        with pytest.raises(ValueError, match="perturbation: only the reactive expert"):
+            dataset.collect(tmp_path / "bad", labeler, TASKS[:1], 1, perturbation=noise, progress=False)
+        with pytest.raises(ValueError, match="expert: unknown"):
+            dataset.collect(tmp_path / "bad", labeler, TASKS[:1], 1, expert="oracle", progress=False)
+    finally:
+        labeler.close()
+    assert "reactive experts" in info["source"] and "perturbed" in info["source"]
+    env = TabletopEnv(image_size=info["image_size"])
+    expected = run_reactive_expert(env, TASKS[0], 6, perturbation=noise)
+    env.close()
+    recorded = [f for f in dataset.read(tmp_path / "noisy").frames() if f["episode_index"] == 1]
+    assert [f["action"].tolist() for f in recorded] == [a.astype(np.float32).tolist() for a in expected.actions]
+    assert all(np.array_equal(f["image"], frame) for f, frame in zip(recorded, expected.frames))
