@@ -13,23 +13,24 @@ if ! cargo fmt --version >/dev/null 2>&1 || ! cargo clippy --version >/dev/null 
   rustup component add rustfmt clippy
 fi
 
-# Headless MuJoCo rendering needs EGL and Mesa (Debian packages).
-EGL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
+# Headless MuJoCo rendering needs EGL and Mesa; the deploy tests run a real
+# Prometheus (Debian packages).
+DEBIAN_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 prometheus"
 missing=""
-for p in $EGL_PACKAGES; do
+for p in $DEBIAN_PACKAGES; do
   dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"
 done
 if [ -n "$missing" ]; then
   echo "== apt-get install$missing"
-  if [ "$(id -u)" -eq 0 ]; then apt-get update -qq && apt-get install -y -qq $missing; else sudo apt-get update -qq && sudo apt-get install -y -qq $missing; fi
+  if [ "$(id -u)" -eq 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing; else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing; fi
 fi
 # Python tests run in a virtual environment with the client package installed.
 if [ ! -x .venv/bin/python ]; then
   echo "== python3 -m venv .venv"
   python3 -m venv .venv
 fi
-echo "== pip install client/python[test] loadtest[test]"
-.venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]"
+echo "== pip install client/python[test] loadtest[test] deploy/requirements-test.txt"
+.venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]" -r deploy/requirements-test.txt
 
 # Each stage prints how long it took, so a slow stage is easy to spot.
 stage() {
@@ -44,4 +45,4 @@ stage "cargo clippy" cargo clippy --workspace --all-targets -- -D warnings
 # Also builds target/debug/rth-server, rth-models and rth-client (cargo builds a
 # package's binaries for its integration tests), which the Python tests run.
 stage "cargo test" cargo test --workspace
-stage "pytest" env MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests
+stage "pytest" env MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests deploy/tests

@@ -79,6 +79,7 @@ async fn readyz(State(s): State<HttpState>) -> Response {
 }
 
 async fn metrics_text(State(s): State<HttpState>) -> Response {
+    metrics::gauge!(crate::metrics::READY).set(if s.app.engine.is_ready() { 1.0 } else { 0.0 });
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         s.metrics.render(),

@@ -11,6 +11,8 @@ pub const QUEUE_WAIT: &str = "rth_queue_wait_seconds";
 pub const BATCH_SIZE: &str = "rth_batch_size";
 pub const QUEUE_DEPTH: &str = "rth_queue_depth";
 pub const ACTIVE_SESSIONS: &str = "rth_active_sessions";
+/// 1 when `/readyz` would answer ready, at the moment of the scrape.
+pub const READY: &str = "rth_ready";
 pub const DECODED_TOKENS: &str = "rth_decoded_tokens_total";
 pub const CORRECTIONS: &str = "rth_corrections_total";
 pub const DROPPED_EXPIRED: &str = "rth_dropped_expired_total";
@@ -89,6 +91,7 @@ fn describe() {
         "Frame jobs waiting for the model thread"
     );
     describe_gauge!(ACTIVE_SESSIONS, Unit::Count, "Sessions not yet expired");
+    describe_gauge!(READY, "1 when the server is ready for steps (as /readyz)");
     describe_counter!(DECODED_TOKENS, Unit::Count, "Tokens decoded");
     describe_counter!(CORRECTIONS, Unit::Count, "Corrected steps recorded");
     describe_counter!(
