@@ -155,8 +155,16 @@ if __name__ == "__main__":
 # -- reactive experts -----------------------------------------------------------
 # The same strategies as the scripted experts above, as functions of the current
 # state: what the expert would do now, from wherever the robot is. A scripted
-# operator uses them to judge a policy's motion mid-episode.
+# operator uses them to judge a policy's motion mid-episode, and `rth-collect
+# --expert reactive` demonstrates with them.
+#
+# Their tolerances are what the physics allows, not what a script can hit: the
+# fingers grasp a cube up to 22 mm off its centre, so the expert starts down when
+# within ALIGN of the spot and corrects x/y on the way down; it goes back up only
+# when it is more than 2 * ALIGN off. A policy that sees a 96-pixel frame cannot
+# place the hand to the millimetre, and a 6 mm rule made it bob up and down.
 TOL = 0.004
+ALIGN = 0.012
 
 
 def _move(env: TabletopEnv, target, grip: float = HOLD, speed: float = 1.0) -> np.ndarray:
@@ -165,17 +173,33 @@ def _move(env: TabletopEnv, target, grip: float = HOLD, speed: float = 1.0) -> n
     return np.array([0, *step, 0, 0, 0, grip])
 
 
-def _at(env: TabletopEnv, target) -> bool:
-    return bool(np.linalg.norm(np.asarray(target) - env.hand_pos) <= TOL)
-
-
 def _terminate() -> np.ndarray:
     return np.array([1, 0, 0, 0, 0, 0, 0, HOLD])
+
+
+def _grip_only(grip: float) -> np.ndarray:
+    return np.array([0, 0, 0, 0, 0, 0, 0, grip])
 
 
 def _holding(env: TabletopEnv, name: str) -> bool:
     between_fingers = env.gripper_pos() - [0, 0, 0.04]
     return env.grip > 0.5 and bool(np.linalg.norm(env.object_pos(name) - between_fingers) < 0.03)
+
+
+def _descend_onto(env: TabletopEnv, xy, above: float, low: float, grip: float = HOLD):
+    """The move that brings the hand down onto `xy` from height `above` to `low`,
+    or None once it is there. High up it first lines up within ALIGN; on the way
+    down it keeps correcting x/y, unless it is off by more than 2 * ALIGN."""
+    hand = env.hand_pos
+    off = float(np.linalg.norm(hand[:2] - xy))
+    if hand[2] <= low + TOL and off <= ALIGN:
+        return None
+    high = hand[2] >= above - TOL
+    if (high and off <= ALIGN) or (not high and off <= 2 * ALIGN):
+        return _move(env, [xy[0], xy[1], low], grip=grip)
+    if high:
+        return _move(env, [xy[0], xy[1], above], grip=grip)
+    return _move(env, [hand[0], hand[1], above], grip=grip)
 
 
 def _reactive_pick_and_carry(env: TabletopEnv, name: str, dest_xy=None) -> np.ndarray:
@@ -184,24 +208,18 @@ def _reactive_pick_and_carry(env: TabletopEnv, name: str, dest_xy=None) -> np.nd
     if _holding(env, name):
         if dest_xy is None:
             return _terminate() if hand[2] >= 0.15 - TOL else _move(env, [hand[0], hand[1], 0.15])
-        if np.linalg.norm(hand[:2] - dest_xy) > TOL:
-            if hand[2] < 0.15 - TOL:
-                return _move(env, [hand[0], hand[1], 0.15])
-            return _move(env, [dest_xy[0], dest_xy[1], 0.15])
-        if hand[2] > GRASP_Z + 0.01 + TOL:
-            return _move(env, [dest_xy[0], dest_xy[1], GRASP_Z + 0.01])
-        return np.array([0, 0, 0, 0, 0, 0, 0, OPEN])
+        move = _descend_onto(env, dest_xy, above=0.15, low=GRASP_Z + 0.01)
+        return _grip_only(OPEN) if move is None else move
     if dest_xy is not None and np.linalg.norm(p[:2] - dest_xy) < 0.03 and p[2] < 0.05:
         # Released at the destination: open fully, back off upward, stop.
         if env.grip > -1:
-            return np.array([0, 0, 0, 0, 0, 0, 0, OPEN])
+            return _grip_only(OPEN)
         return _terminate() if hand[2] >= 0.15 - TOL else _move(env, [hand[0], hand[1], 0.15])
-    if np.linalg.norm(hand[:2] - p[:2]) <= 0.006:
-        if hand[2] > GRASP_Z + TOL:
-            return _move(env, [p[0], p[1], GRASP_Z], grip=OPEN if env.grip > -1 else HOLD)
-        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
+    if env.grip >= 1 and hand[2] < 0.12 - TOL:
+        return _move(env, [hand[0], hand[1], 0.12], grip=OPEN)  # closed on nothing: back up, reopen
     grip = OPEN if env.grip > -1 else HOLD
-    return _move(env, [p[0], p[1], 0.12], grip=grip)
+    move = _descend_onto(env, p[:2], above=0.12, low=GRASP_Z, grip=grip)
+    return _grip_only(CLOSE) if move is None else move
 
 
 def _reactive_push_left(env: TabletopEnv, target: float = 0.11) -> np.ndarray:
@@ -211,30 +229,30 @@ def _reactive_push_left(env: TabletopEnv, target: float = 0.11) -> np.ndarray:
     if p[1] - start[1] >= target:
         return _terminate() if hand[2] >= 0.12 - TOL else _move(env, [hand[0], hand[1], 0.12])
     if env.grip < 1:
-        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
-    behind = [p[0], p[1] - 0.06]
-    if hand[2] < 0.09 and abs(hand[0] - p[0]) < 0.01 and p[1] - 0.08 < hand[1] < p[1]:
+        return _grip_only(CLOSE)
+    if hand[2] < 0.09 and abs(hand[0] - p[0]) < ALIGN and p[1] - 0.08 < hand[1] < p[1]:
         return _move(env, [p[0], start[1] + target + 0.025, PUSH_Z], speed=0.3)
-    if np.linalg.norm(hand[:2] - behind) <= 0.006:
-        return _move(env, [behind[0], behind[1], PUSH_Z])
-    if hand[2] < 0.12 - TOL and np.linalg.norm(hand[:2] - p[:2]) < 0.06:
-        return _move(env, [hand[0], hand[1], 0.12])
-    return _move(env, [behind[0], behind[1], 0.12])
+    if hand[2] < 0.12 - TOL and np.linalg.norm(hand[:2] - p[:2]) < 0.045:
+        return _move(env, [hand[0], hand[1], 0.12])  # too close to the cube to come down: up first
+    move = _descend_onto(env, [p[0], p[1] - 0.06], above=0.12, low=PUSH_Z)
+    if move is None:  # behind the cube and down: start the stroke
+        return _move(env, [p[0], start[1] + target + 0.025, PUSH_Z], speed=0.3)
+    return move
 
 
 def _reactive_knock(env: TabletopEnv) -> np.ndarray:
     if env.object_up("blue_cylinder")[2] < 0.5:
         return _terminate()
     if env.grip < 1:
-        return np.array([0, 0, 0, 0, 0, 0, 0, CLOSE])
+        return _grip_only(CLOSE)
     p = env.object_pos("blue_cylinder")
     hand = env.hand_pos
-    if hand[2] <= KNOCK_Z + TOL and abs(hand[1] - p[1]) < 0.01 and hand[0] < p[0] + 0.08 - TOL:
+    if hand[2] <= KNOCK_Z + TOL and abs(hand[1] - p[1]) < ALIGN and p[0] - 0.09 < hand[0] < p[0] + 0.08 - TOL:
         return _move(env, [p[0] + 0.08, p[1], KNOCK_Z])
-    start = [p[0] - 0.07, p[1]]
-    if np.linalg.norm(hand[:2] - start) <= 0.006:
-        return _move(env, [start[0], start[1], KNOCK_Z])
-    return _move(env, [start[0], start[1], 0.15])
+    if hand[0] >= p[0] + 0.08 - TOL and hand[2] <= KNOCK_Z + TOL:
+        return _grip_only(HOLD)  # the stroke is done: wait for the cylinder to fall
+    move = _descend_onto(env, [p[0] - 0.07, p[1]], above=0.15, low=KNOCK_Z)
+    return _move(env, [p[0] + 0.08, p[1], KNOCK_Z]) if move is None else move
 
 
 def expert_action_now(env: TabletopEnv) -> np.ndarray:
