@@ -76,8 +76,18 @@ def encode_frame(frame) -> "pb.Frame":
     return pb.Frame(raw=pb.RawImage(rgb8=np.ascontiguousarray(arr).tobytes(), width=w, height=h))
 
 
+# The header a load balancer hashes on to keep a session on one replica
+# (deploy/nginx/rth.conf).
+SESSION_HEADER = "x-rth-session"
+
+
 class RthClient:
-    """`RthClient("127.0.0.1:50051").step(frame, "pick the red cube", session_id="r1")`."""
+    """`RthClient("127.0.0.1:50051").step(frame, "pick the red cube", session_id="r1")`.
+
+    Every call about a session carries its id in the `x-rth-session` header, and
+    every step sends back the session state of the previous reply (`resume`), so
+    behind a load balancer a session that lands on another replica (its own died)
+    continues where it was. A replica that already has the session ignores it."""
 
     def __init__(self, target: str, token: str | None = None, timeout: float = 10.0):
         self.target = target
@@ -85,13 +95,30 @@ class RthClient:
         self.stub = pb_grpc.PolicyStub(self.channel)
         self.metadata = [("authorization", f"Bearer {token}")] if token else []
         self.timeout = timeout
+        self.states: dict[str, "pb.AsyncState"] = {}  # the last reply's state, per session
 
-    def _call(self, method, request):
-        return method(request, timeout=self.timeout, metadata=self.metadata)
+    def session_metadata(self, session_id: str) -> list[tuple[str, str]]:
+        return [*self.metadata, (SESSION_HEADER, session_id)]
+
+    def _call(self, method, request, session_id: str | None = None):
+        metadata = self.session_metadata(session_id) if session_id else self.metadata
+        return method(request, timeout=self.timeout, metadata=metadata)
+
+    def with_resume(self, request):
+        """`request` with the session's last known state attached."""
+        state = self.states.get(request.session_id)
+        if state is not None:
+            request.resume.CopyFrom(state)
+        return request
+
+    def remember(self, response):
+        self.states[response.session_id] = response.state
 
     def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0) -> StepResult:
         start = time.perf_counter()
-        r = self._call(self.stub.Step, step_request(frame, task, session_id, episode_id, mode, period))
+        request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period))
+        r = self._call(self.stub.Step, request, session_id)
+        self.remember(r)
         result = step_result(r)
         result.client_ms = (time.perf_counter() - start) * 1e3
         return result
@@ -103,10 +130,11 @@ class RthClient:
         return self._call(
             self.stub.SetCorrection,
             pb.SetCorrectionRequest(session_id=session_id, motion=motion, expire_after_steps=expire_after_steps, expire_after_seconds=expire_after_seconds),
+            session_id,
         )
 
     def clear_correction(self, session_id: str):
-        return self._call(self.stub.ClearCorrection, pb.ClearCorrectionRequest(session_id=session_id))
+        return self._call(self.stub.ClearCorrection, pb.ClearCorrectionRequest(session_id=session_id), session_id)
 
     def label(self, actions) -> list[str]:
         req = pb.LabelRequest(actions=[pb.ActionVector(values=list(map(float, a))) for a in actions])
@@ -114,7 +142,7 @@ class RthClient:
 
     def watch(self, session_id: str):
         """Iterator of session events (the first is a snapshot); cancel() the returned call to stop."""
-        return self.stub.WatchSession(pb.WatchSessionRequest(session_id=session_id), metadata=self.metadata)
+        return self.stub.WatchSession(pb.WatchSessionRequest(session_id=session_id), metadata=self.session_metadata(session_id))
 
     def close(self):
         self.channel.close()

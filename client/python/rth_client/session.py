@@ -33,7 +33,7 @@ class StreamingSession:
         self._pending: deque[tuple[Future, float]] = deque()
         self._lock = threading.Lock()
         self._closed = False
-        self._call = client.stub.StreamSteps(self._request_iter(), metadata=client.metadata)
+        self._call = client.stub.StreamSteps(self._request_iter(), metadata=client.session_metadata(session_id))
         self._reader = threading.Thread(target=self._read, name=f"rth-stream-{session_id}", daemon=True)
         self._reader.start()
 
@@ -50,6 +50,7 @@ class StreamingSession:
                 now = time.perf_counter()
                 with self._lock:
                     future, sent = self._pending.popleft()
+                self.client.remember(response)
                 result = step_result(response)
                 result.client_ms = (now - sent) * 1e3
                 future.set_result(result)
@@ -68,7 +69,7 @@ class StreamingSession:
 
     def submit(self, frame) -> Future:
         """Queues a step for `frame` (validated here) and returns a Future of its StepResult."""
-        request = step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period)
+        request = self.client.with_resume(step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period))
         future: Future = Future()
         with self._lock:
             if self._closed:

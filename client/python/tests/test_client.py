@@ -103,3 +103,29 @@ def test_gif_captions_break_between_words_and_fit_the_frame():
     assert all(width(line) <= 20 for line in lines)
     assert " ".join(lines) == "12: move arm down and right and close gripper"
     assert caption_lines("averyveryverylongword x", width, 5) == ["averyveryverylongword", "x"]
+
+
+def test_a_session_continues_on_another_replica_from_the_state_the_client_kept(server, tmp_path):
+    from rth_client.client import RthClient
+    from rth_client.session import StreamingSession
+    from rth_client.testing import running_server
+
+    env = TabletopEnv()
+    frame = env.reset("pick the red cube", 0)
+    task = "pick the red cube"
+    first = [server.step(frame, task, session_id="moving", episode_id="e1") for _ in range(3)]
+    assert server.states["moving"].step_index == 3
+    with running_server(tmp_path) as other:
+        other.states = dict(server.states)  # what a load balancer switch looks like to the client
+        moved = other.step(frame, task, session_id="moving", episode_id="e1")
+        assert moved.step_index == 3, "the step index continues"
+        assert moved.motion_used == first[-1].predicted_motion, "the motion predicted on the old replica is used"
+        with StreamingSession(other, "moving", task, episode_id="e1") as stream:
+            assert stream.step(frame).step_index == 4
+        assert other.states["moving"].step_index == 5
+        fresh = RthClient(other.target)
+        try:
+            assert fresh.step(frame, task, session_id="moving", episode_id="e2").step_index == 0, "a new episode starts over"
+        finally:
+            fresh.close()
+    env.close()
