@@ -9,6 +9,8 @@
 //! # Ok(()) }
 //! ```
 
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use rth_proto::v1 as pb;
@@ -17,7 +19,7 @@ use tonic::metadata::MetadataValue;
 use tonic::transport::Channel;
 use tonic::{Request, Status, Streaming};
 
-pub use rth_proto::v1::{QueryingMode, StepResponse};
+pub use rth_proto::v1::{AsyncState, CorrectionState, QueryingMode, StepResponse};
 
 /// What one step sends.
 #[derive(Debug, Clone)]
@@ -30,6 +32,9 @@ pub struct StepArgs {
     pub mode: QueryingMode,
     pub period: u32,
     pub deadline: Option<Duration>,
+    /// State to continue from; `None` sends the client's last known state of
+    /// the session (see [`Client`]).
+    pub resume: Option<pb::AsyncState>,
 }
 
 impl StepArgs {
@@ -42,6 +47,7 @@ impl StepArgs {
             mode: QueryingMode::Async,
             period: 0,
             deadline: None,
+            resume: None,
         }
     }
 
@@ -58,16 +64,69 @@ impl StepArgs {
             client_time_unix_us: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_micros() as u64),
-            resume: None,
+            resume: self.resume,
         }
     }
 }
 
+/// The header a load balancer hashes on to keep a session on one replica
+/// (deploy/nginx/rth.conf).
+pub const SESSION_HEADER: &str = "x-rth-session";
+
+/// The last reply's state of each session, shared by a client's clones.
+#[derive(Clone, Default)]
+struct SessionStates(Arc<Mutex<HashMap<String, pb::AsyncState>>>);
+
+impl SessionStates {
+    fn remember(&self, response: &StepResponse) {
+        if let Some(state) = &response.state {
+            self.0
+                .lock()
+                .expect("not poisoned")
+                .insert(response.session_id.clone(), state.clone());
+        }
+    }
+
+    fn attach(&self, mut args: StepArgs) -> StepArgs {
+        if args.resume.is_none() {
+            args.resume = self
+                .0
+                .lock()
+                .expect("not poisoned")
+                .get(&args.session_id)
+                .cloned();
+        }
+        args
+    }
+}
+
+/// The replies of [`Client::stream_steps`], in order.
+pub struct StepStream {
+    inner: Streaming<StepResponse>,
+    states: SessionStates,
+}
+
+impl StepStream {
+    pub async fn message(&mut self) -> Result<Option<StepResponse>, Status> {
+        let next = self.inner.message().await?;
+        if let Some(r) = &next {
+            self.states.remember(r);
+        }
+        Ok(next)
+    }
+}
+
 /// A connected client; cheap to clone.
+///
+/// Every call about a session carries its id in the `x-rth-session` header, and
+/// every step sends back the session state of its previous reply (`resume`), so
+/// behind a load balancer a session that lands on another replica continues
+/// where it was. A replica that already has the session ignores it.
 #[derive(Clone)]
 pub struct Client {
     inner: PolicyClient<Channel>,
     token: Option<MetadataValue<tonic::metadata::Ascii>>,
+    states: SessionStates,
 }
 
 impl Client {
@@ -78,7 +137,11 @@ impl Client {
             .map(|t| format!("Bearer {t}").parse())
             .transpose()
             .map_err(|_| anyhow::anyhow!("the token is not valid header text"))?;
-        Ok(Self { inner, token })
+        Ok(Self {
+            inner,
+            token,
+            states: SessionStates::default(),
+        })
     }
 
     fn request<T>(&self, message: T) -> Request<T> {
@@ -89,23 +152,54 @@ impl Client {
         r
     }
 
+    /// A request about `session_id`, routed by it.
+    fn session_request<T>(&self, session_id: &str, message: T) -> Result<Request<T>, Status> {
+        let mut r = self.request(message);
+        let id = session_id
+            .parse()
+            .map_err(|_| Status::invalid_argument("session_id: is not valid header text"))?;
+        r.metadata_mut().insert(SESSION_HEADER, id);
+        Ok(r)
+    }
+
+    /// The state the last reply of `session_id` carried, if any.
+    pub fn session_state(&self, session_id: &str) -> Option<pb::AsyncState> {
+        self.states
+            .0
+            .lock()
+            .expect("not poisoned")
+            .get(session_id)
+            .cloned()
+    }
+
     pub async fn step(&mut self, args: StepArgs) -> Result<StepResponse, Status> {
         let deadline = args.deadline;
-        let mut r = self.request(args.request());
+        let session_id = args.session_id.clone();
+        let mut r = self.session_request(&session_id, self.states.attach(args).request())?;
         if let Some(d) = deadline {
             r.set_timeout(d);
         }
-        Ok(self.inner.step(r).await?.into_inner())
+        let response = self.inner.step(r).await?.into_inner();
+        self.states.remember(&response);
+        Ok(response)
     }
 
-    /// Streams steps: responses come back one per request, in order.
+    /// Streams the steps of one session: replies come back one per request, in order.
     pub async fn stream_steps(
         &mut self,
+        session_id: &str,
         steps: impl tokio_stream::Stream<Item = StepArgs> + Send + 'static,
-    ) -> Result<Streaming<StepResponse>, Status> {
+    ) -> Result<StepStream, Status> {
         use tokio_stream::StreamExt;
-        let r = self.request(steps.map(StepArgs::request));
-        Ok(self.inner.stream_steps(r).await?.into_inner())
+        let states = self.states.clone();
+        let r = self.session_request(
+            session_id,
+            steps.map(move |args| states.attach(args).request()),
+        )?;
+        Ok(StepStream {
+            inner: self.inner.stream_steps(r).await?.into_inner(),
+            states: self.states.clone(),
+        })
     }
 
     pub async fn set_correction(
@@ -115,13 +209,16 @@ impl Client {
         expire_after_steps: u32,
         expire_after_seconds: f64,
     ) -> Result<pb::CorrectionState, Status> {
-        let r = self.request(pb::SetCorrectionRequest {
-            session_id: session_id.into(),
-            motion: motion.into(),
-            expire_after_steps,
-            expire_after_seconds,
-            free_text: false,
-        });
+        let r = self.session_request(
+            session_id,
+            pb::SetCorrectionRequest {
+                session_id: session_id.into(),
+                motion: motion.into(),
+                expire_after_steps,
+                expire_after_seconds,
+                free_text: false,
+            },
+        )?;
         Ok(self.inner.set_correction(r).await?.into_inner())
     }
 
@@ -129,23 +226,32 @@ impl Client {
         &mut self,
         session_id: &str,
     ) -> Result<pb::CorrectionState, Status> {
-        let r = self.request(pb::ClearCorrectionRequest {
-            session_id: session_id.into(),
-        });
+        let r = self.session_request(
+            session_id,
+            pb::ClearCorrectionRequest {
+                session_id: session_id.into(),
+            },
+        )?;
         Ok(self.inner.clear_correction(r).await?.into_inner())
     }
 
     pub async fn session(&mut self, session_id: &str) -> Result<pb::SessionInfo, Status> {
-        let r = self.request(pb::GetSessionRequest {
-            session_id: session_id.into(),
-        });
+        let r = self.session_request(
+            session_id,
+            pb::GetSessionRequest {
+                session_id: session_id.into(),
+            },
+        )?;
         Ok(self.inner.get_session(r).await?.into_inner())
     }
 
     pub async fn watch(&mut self, session_id: &str) -> Result<Streaming<pb::SessionEvent>, Status> {
-        let r = self.request(pb::WatchSessionRequest {
-            session_id: session_id.into(),
-        });
+        let r = self.session_request(
+            session_id,
+            pb::WatchSessionRequest {
+                session_id: session_id.into(),
+            },
+        )?;
         Ok(self.inner.watch_session(r).await?.into_inner())
     }
 

@@ -174,7 +174,9 @@ async fn main() -> Result<()> {
                     Ok(a)
                 })
                 .collect::<Result<Vec<_>>>()?;
-            let mut responses = client.stream_steps(tokio_stream::iter(steps)).await?;
+            let mut responses = client
+                .stream_steps(&session, tokio_stream::iter(steps))
+                .await?;
             while let Some(r) = responses.message().await? {
                 println!("{}", step_json(&r));
             }

@@ -31,7 +31,10 @@ async fn client_round_trips() {
     let mut watch = c.watch("cli").await.unwrap();
     assert!(watch.message().await.unwrap().unwrap().snapshot);
     let steps = vec![StepArgs::new("cli", "pick the red cube", FRAME.to_vec()); 2];
-    let mut responses = c.stream_steps(tokio_stream::iter(steps)).await.unwrap();
+    let mut responses = c
+        .stream_steps("cli", tokio_stream::iter(steps))
+        .await
+        .unwrap();
     let first = responses.message().await.unwrap().unwrap();
     assert_eq!(
         (first.step_index, first.motion_used.as_str()),
@@ -56,4 +59,71 @@ async fn client_round_trips() {
     );
     assert!(!c.clear_correction("cli").await.unwrap().active);
     server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_and_its_correction_continue_on_another_replica() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut replicas = Vec::new();
+    for name in ["a.rthc", "b.rthc"] {
+        let server = rth_server::start(ServerConfig::for_tests(dir.path().join(name)))
+            .await
+            .unwrap();
+        server.wait_ready(Duration::from_secs(60)).await.unwrap();
+        replicas.push(server);
+    }
+    let endpoint = |i: usize| format!("http://{}", replicas[i].grpc_addr);
+    let mut first = Client::connect(&endpoint(0), None).await.unwrap();
+    let step = || StepArgs::new("moving", "pick the red cube", FRAME.to_vec());
+    first.step(step()).await.unwrap();
+    first
+        .set_correction("moving", "move arm up", 3, 0.0)
+        .await
+        .unwrap();
+    let corrected = first.step(step()).await.unwrap();
+    assert!(corrected.correction_active);
+    let state = first.session_state("moving").unwrap();
+    assert_eq!(state.step_index, 2);
+    assert_eq!(state.correction.as_ref().unwrap().steps_left, 2);
+
+    // The replica died; the robot reaches the other one with what it kept.
+    let mut second = Client::connect(&endpoint(1), None).await.unwrap();
+    let mut moved = step();
+    moved.resume = Some(state);
+    let r = second.step(moved).await.unwrap();
+    assert_eq!(r.step_index, 2);
+    assert!(r.correction_active);
+    assert_eq!(r.motion_used, "move arm up");
+    let mut stream = second
+        .stream_steps("moving", tokio_stream::iter(vec![step()]))
+        .await
+        .unwrap();
+    let last = stream.message().await.unwrap().unwrap();
+    assert_eq!((last.step_index, last.correction_active), (3, true));
+    assert!(
+        second.session_state("moving").unwrap().correction.is_none(),
+        "expired after its 3 steps, on two replicas"
+    );
+
+    // A carried correction is checked like a new one.
+    let mut bad = step();
+    bad.session_id = "other".into();
+    bad.resume = Some(rth_client::AsyncState {
+        correction: Some(rth_client::CorrectionState {
+            active: true,
+            motion: "juggle".into(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    });
+    let err = second.step(bad).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(
+        err.message().contains("resume.correction.motion"),
+        "{}",
+        err.message()
+    );
+    for server in replicas {
+        server.shutdown().await;
+    }
 }

@@ -12,7 +12,7 @@ use crate::engine::Engine;
 use crate::error::ServeError;
 use crate::recorder::CorrectionRecorder;
 use crate::sessions::{correction_view, Correction, CorrectionView, Session, SessionStore};
-use crate::validation::{check_id, check_task, frame_pixels, FrameInput};
+use crate::validation::{check_id, check_task, frame_pixels, FrameInput, ResumeCorrection};
 
 pub struct AppState {
     pub policy: Arc<Policy>,
@@ -107,15 +107,22 @@ impl AppState {
         tokio_stream::wrappers::ReceiverStream::new(rx)
     }
 
-    pub fn set_correction(&self, req: CorrectionRequest) -> Result<CorrectionView, ServeError> {
-        check_id("session_id", &req.session_id, true)?;
+    /// A checked correction; `fields` names the request's motion, free-text and
+    /// seconds fields in errors.
+    fn checked_correction(
+        &self,
+        fields: [&'static str; 3],
+        req: &CorrectionRequest,
+        now: Instant,
+    ) -> Result<Correction, ServeError> {
+        let [motion_field, free_text_field, seconds_field] = fields;
         let motion = req.motion.trim();
         if motion.is_empty() {
-            return Err(ServeError::invalid("motion", "is empty"));
+            return Err(ServeError::invalid(motion_field, "is empty"));
         }
         if motion.len() > MAX_CORRECTION_BYTES || motion.chars().any(char::is_control) {
             return Err(ServeError::invalid(
-                "motion",
+                motion_field,
                 format!("must be at most {MAX_CORRECTION_BYTES} bytes of printable text"),
             ));
         }
@@ -124,25 +131,57 @@ impl AppState {
             Err(_) if req.free_text && self.allow_free_text_corrections => motion.to_string(),
             Err(e) if req.free_text => {
                 return Err(ServeError::invalid(
-                    "free_text",
+                    free_text_field,
                     format!("this server does not accept free-text corrections (start it with --allow-free-text-corrections); {e}"),
                 ))
             }
-            Err(e) => return Err(ServeError::invalid("motion", e.to_string())),
+            Err(e) => return Err(ServeError::invalid(motion_field, e.to_string())),
         };
         let secs = req.expire_after_seconds;
         if !(secs.is_finite() && (0.0..=MAX_CORRECTION_SECONDS).contains(&secs)) {
             return Err(ServeError::invalid(
-                "expire_after_seconds",
+                seconds_field,
                 format!("must be in 0..={MAX_CORRECTION_SECONDS}"),
             ));
         }
-        let now = Instant::now();
-        let correction = Correction {
+        Ok(Correction {
             motion,
             steps_left: (req.expire_after_steps > 0).then_some(req.expire_after_steps),
             expires_at: (secs > 0.0).then(|| now + Duration::from_secs_f64(secs)),
+        })
+    }
+
+    /// A correction carried in a step's resume state, checked as a new one would
+    /// be (free text only where this server accepts it).
+    pub fn resumed_correction(
+        &self,
+        session_id: &str,
+        carried: &ResumeCorrection,
+        now: Instant,
+    ) -> Result<Correction, ServeError> {
+        let req = CorrectionRequest {
+            session_id: session_id.to_string(),
+            motion: carried.motion.clone(),
+            expire_after_steps: carried.steps_left,
+            expire_after_seconds: carried.seconds_left,
+            free_text: self.allow_free_text_corrections,
         };
+        self.checked_correction(
+            [
+                "resume.correction.motion",
+                "resume.correction.motion",
+                "resume.correction.seconds_left",
+            ],
+            &req,
+            now,
+        )
+    }
+
+    pub fn set_correction(&self, req: CorrectionRequest) -> Result<CorrectionView, ServeError> {
+        check_id("session_id", &req.session_id, true)?;
+        let now = Instant::now();
+        let correction =
+            self.checked_correction(["motion", "free_text", "expire_after_seconds"], &req, now)?;
         let session = self.sessions.get_or_create(&req.session_id);
         let view = correction_view(&session.id, Some(&correction), now);
         session.state.lock().expect("not poisoned").correction = Some(correction);

@@ -16,7 +16,7 @@ use crate::app::{AppState, CorrectionRequest, ModelView, SessionView};
 use crate::error::ServeError;
 use crate::sessions::{CorrectionView, NamedValue, SessionEvent};
 use crate::step::{check_deadline, run_step, StepOutcome};
-use crate::validation::{validate_step, FrameInput, Mode, RawStep, ResumeState};
+use crate::validation::{validate_step, FrameInput, Mode, RawStep, ResumeCorrection, ResumeState};
 
 pub struct GrpcService {
     pub app: Arc<AppState>,
@@ -87,6 +87,11 @@ fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
             step_index: r.step_index,
             next_motion: r.next_motion,
             episode_id: r.episode_id,
+            correction: r.correction.filter(|c| c.active).map(|c| ResumeCorrection {
+                motion: c.motion,
+                steps_left: c.steps_left,
+                seconds_left: c.seconds_left,
+            }),
         }),
     })
 }
@@ -116,6 +121,13 @@ fn step_response(o: StepOutcome) -> pb::StepResponse {
             step_index: o.state.step_index,
             next_motion: o.state.next_motion,
             episode_id: o.state.episode_id,
+            correction: o.state.correction.map(|c| pb::CorrectionState {
+                session_id: o.session_id.clone(),
+                active: true,
+                motion: c.motion,
+                steps_left: c.steps_left,
+                seconds_left: c.seconds_left,
+            }),
         }),
         session_id: o.session_id,
         episode_id: o.episode_id,

@@ -14,8 +14,8 @@ use crate::app::AppState;
 use crate::engine::{FrameJob, QuerySpec};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::sessions::{NamedValue, SessionEvent};
-use crate::validation::{Mode, ResumeState, ValidStep};
+use crate::sessions::{correction_view, NamedValue, SessionEvent};
+use crate::validation::{Mode, ResumeCorrection, ResumeState, ValidStep};
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StepTimings {
@@ -152,14 +152,20 @@ pub async fn run_step(
     // Read the session; nothing is written back unless the step succeeds.
     let (step_index, previous, last_predicted, correction) = {
         let mut state = session.state.lock().expect("not poisoned");
-        let correction = state.active_correction(Instant::now());
+        let now = Instant::now();
+        let mut correction = state.active_correction(now);
         let fresh = state.step_index == 0 && state.next_motion.is_none();
         let resume = step
             .resume
             .as_ref()
             .filter(|r| fresh && r.episode_id == step.episode_id);
         if let Some(r) = resume {
-            // A session new to this replica continues where the client says it was.
+            // A session new to this replica continues where the client says it
+            // was, with its correction unless one was set here since.
+            if let (None, Some(carried)) = (&correction, &r.correction) {
+                state.correction = Some(app.resumed_correction(&step.session_id, carried, now)?);
+                correction = state.active_correction(now);
+            }
             let motion = Some(r.next_motion.clone()).filter(|m| !m.is_empty());
             (r.step_index, motion.clone(), motion, correction)
         } else if state.episode_id == step.episode_id {
@@ -245,7 +251,7 @@ pub async fn run_step(
         record_correction(app, &step, step_index, &motion_used, &predicted).await?;
     }
     let next_index = step_index + 1;
-    {
+    let carried_correction = {
         let mut state = session.state.lock().expect("not poisoned");
         state.episode_id = step.episode_id.clone();
         state.task = step.task.clone();
@@ -259,7 +265,17 @@ pub async fn run_step(
                 }
             }
         }
-    }
+        let now = Instant::now();
+        state.active_correction(now);
+        state.correction.as_ref().map(|c| {
+            let view = correction_view(&step.session_id, Some(c), now);
+            ResumeCorrection {
+                motion: view.motion,
+                steps_left: view.steps_left,
+                seconds_left: view.seconds_left,
+            }
+        })
+    };
     let _ = session.events.send(SessionEvent {
         session_id: step.session_id.clone(),
         episode_id: step.episode_id.clone(),
@@ -288,6 +304,7 @@ pub async fn run_step(
             step_index: next_index,
             next_motion: predicted.clone(),
             episode_id: step.episode_id.clone(),
+            correction: carried_correction,
         },
         session_id: step.session_id,
         episode_id: step.episode_id,

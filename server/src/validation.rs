@@ -115,6 +115,18 @@ pub struct ResumeState {
     pub step_index: u64,
     pub next_motion: String,
     pub episode_id: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub correction: Option<ResumeCorrection>,
+}
+
+/// An active correction as it travels in [`ResumeState`]; 0 means no limit.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ResumeCorrection {
+    pub motion: String,
+    #[serde(default)]
+    pub steps_left: u32,
+    #[serde(default)]
+    pub seconds_left: f64,
 }
 
 /// A step request off the wire, before checking.

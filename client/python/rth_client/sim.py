@@ -63,7 +63,10 @@ def scene_xml(image_size: int) -> str:
     <light pos="0 0 1.5" dir="0 0 -1" castshadow="false"/>
     <geom name="table" type="plane" size="0.6 0.6 0.01" material="table"/>
     <geom name="plate" type="cylinder" size="0.05 0.002" pos="0.15 -0.15 0.002" rgba="0.95 0.95 0.9 1" contype="0" conaffinity="0"/>
-    <camera name="front" pos="0.75 0 0.55" xyaxes="0 1 0 -0.55 0 0.83" fovy="50"/>
+    <!-- Framed on the workspace, so a 96-pixel frame shows the fingers and a
+         cube 8-10 pixels wide: a far camera left them 3-4 pixels, too few to
+         see whether the hand is over the cube or has closed on it. -->
+    <camera name="front" pos="0.344 -0.02 0.551" xyaxes="0 1 0 -0.819 0 0.574" fovy="45"/>
     <body name="target" mocap="true" pos="0 0 0.25"/>
     <body name="hand" pos="0 0 0.25">
       <freejoint name="hand"/>

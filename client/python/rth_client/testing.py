@@ -28,7 +28,8 @@ def server_binary() -> Path:
 
 @contextmanager
 def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeout: float = 60.0):
-    """Yields an RthClient connected to a fresh server; `client.http_url` is its HTTP address.
+    """Yields an RthClient connected to a fresh server; `client.http_url` is its HTTP
+    address, `client.process` the server's Popen.
     The server's log goes to workdir/server.log; corrections to workdir/corrections.rthc."""
     from .client import RthClient
 
@@ -39,6 +40,7 @@ def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeou
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
     client = RthClient(f"127.0.0.1:{grpc_port}")
     client.http_url = f"http://127.0.0.1:{http_port}"
+    client.process = proc
     try:
         deadline = time.time() + ready_timeout
         while True:

@@ -520,9 +520,11 @@ pub fn train(
                 name: config.name.clone(),
                 training_run: config.training_run.clone(),
             }));
-            let has_mean = ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
+            // The mean frame describes the data, so fine-tuning on other data
+            // (another camera, say) computes it anew.
+            ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
-            (trainer, fresh_state, has_mean)
+            (trainer, fresh_state, false)
         }
         (None, None) => {
             let (config, tokenizer_json) = fresh_config(&InitOptions {

@@ -1,0 +1,140 @@
+"""Session affinity and failover with real parts: two rth-server replicas behind
+Debian's nginx with deploy/nginx/rth.conf, on 127.0.0.1. Each session stays on one
+replica; after `kill -9` of one, its sessions continue on the other from the state
+their client sends back, corrections included."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from rth_client.client import RthClient
+from rth_client.sim import TabletopEnv
+from rth_client.testing import free_port, running_server
+
+DEPLOY = Path(__file__).resolve().parents[1]
+TASK = "pick the red cube"
+SESSIONS = [f"robot-{i}" for i in range(8)]
+CORRECTION = "move arm up"
+
+
+def nginx_binary() -> str:
+    found = shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.path.exists(p)), None)
+    if found is None:
+        pytest.fail("nginx is missing: ./test.sh installs Debian's nginx package")
+    return found
+
+
+def nginx_config(work: Path, listen_grpc: int, listen_http: int, replicas) -> Path:
+    """deploy/nginx/rth.conf with loopback ports, inside a minimal nginx.conf."""
+    conf = (DEPLOY / "nginx" / "rth.conf").read_text()
+    conf = re.sub(r"server rth-(\d+):50051", lambda m: f"server 127.0.0.1:{replicas[int(m[1])].grpc_port}", conf)
+    conf = re.sub(r"server rth-(\d+):8080", lambda m: f"server 127.0.0.1:{replicas[int(m[1])].http_port}", conf)
+    conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{listen_grpc} http2;")
+    conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{listen_http};")
+    (work / "rth.conf").write_text(conf)
+    temp = " ".join(f"{k}_temp_path {work / k};" for k in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
+    user = "user root;" if os.geteuid() == 0 else ""
+    main = f"""{user} daemon off; worker_processes 1; pid {work / 'nginx.pid'}; error_log {work / 'error.log'} info;
+events {{ worker_connections 512; }}
+http {{ access_log {work / 'access.log'}; {temp} include {work / 'rth.conf'}; }}
+"""
+    (work / "nginx.conf").write_text(main)
+    return work / "nginx.conf"
+
+
+def where(replicas, session_id: str) -> list[int]:
+    """Indexes of the replicas that hold the session."""
+    found = []
+    for i, r in enumerate(replicas):
+        if r.process.poll() is not None:
+            continue
+        try:
+            r.stub.GetSession(r.pb.GetSessionRequest(session_id=session_id), timeout=5)
+            found.append(i)
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.NOT_FOUND:
+                raise
+    return found
+
+
+def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
+    from rth_client.client import pb
+
+    nginx = nginx_binary()
+    env = TabletopEnv()
+    frame = env.reset(TASK, 0)
+    env.close()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    with running_server(tmp_path / "a") as a, running_server(tmp_path / "b") as b:
+        replicas = [a, b]
+        for r in replicas:
+            r.pb = pb
+            r.grpc_port = int(r.target.rsplit(":", 1)[1])
+            r.http_port = int(r.http_url.rsplit(":", 1)[1])
+        lb_grpc, lb_http = free_port(), free_port()
+        config = nginx_config(tmp_path, lb_grpc, lb_http, replicas)
+        proxy = subprocess.Popen([nginx, "-c", str(config), "-e", str(tmp_path / "error.log")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        robot = RthClient(f"127.0.0.1:{lb_grpc}")
+        try:
+            deadline = time.time() + 20
+            while True:
+                try:
+                    robot.model_info()
+                    break
+                except grpc.RpcError:
+                    if proxy.poll() is not None or time.time() > deadline:
+                        pytest.fail(f"nginx did not come up: {(tmp_path / 'error.log').read_text()[-2000:]}")
+                    time.sleep(0.2)
+
+            for _ in range(3):
+                for s in SESSIONS:
+                    robot.step(frame, TASK, session_id=s, episode_id="e1")
+            homes = {s: where(replicas, s) for s in SESSIONS}
+            assert all(len(h) == 1 for h in homes.values()), f"each session lives on one replica: {homes}"
+            assert {h[0] for h in homes.values()} == {0, 1}, f"the hash spreads sessions over both replicas: {homes}"
+            victim = 0
+            moved = [s for s in SESSIONS if homes[s] == [victim]]
+            stayed = [s for s in SESSIONS if homes[s] != [victim]]
+            corrected = moved[0]
+            robot.set_correction(corrected, CORRECTION, expire_after_steps=10)
+            # The robot learns of a correction from its next reply's state.
+            assert robot.step(frame, TASK, session_id=corrected, episode_id="e1").correction_active
+            last_motion = {s: robot.states[s].next_motion for s in SESSIONS}
+
+            os.kill(replicas[victim].process.pid, signal.SIGKILL)
+            replicas[victim].process.wait(timeout=10)
+
+            failed, after = 0, {}
+            for _ in range(3):
+                for s in SESSIONS:
+                    try:
+                        after.setdefault(s, []).append(robot.step(frame, TASK, session_id=s, episode_id="e1"))
+                    except grpc.RpcError:
+                        failed += 1
+            print(f"\nfailover: {3 * len(SESSIONS) + 1} steps before the kill, {sum(map(len, after.values()))} after, "
+                  f"{failed} failed, {len(moved)} sessions moved, {len(stayed)} stayed")
+            assert failed == 0, "no step fails: none was in flight at the kill"
+            for s in SESSIONS:
+                start = 4 if s == corrected else 3
+                assert [r.step_index for r in after[s]] == [start, start + 1, start + 2], f"{s}: the step index continues"
+                assert where(replicas, s) == [1], f"{s} is served by the survivor"
+            for s in moved:
+                if s != corrected:
+                    assert after[s][0].motion_used == last_motion[s], f"{s}: the motion predicted before the kill is used"
+            assert all(r.correction_active and r.motion_used == CORRECTION for r in after[corrected]), "the correction moved with its session"
+            assert robot.states[corrected].correction.steps_left == 10 - 4
+        finally:
+            robot.close()
+            proxy.terminate()
+            proxy.wait(timeout=10)
