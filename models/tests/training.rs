@@ -141,8 +141,11 @@ mod runs {
     use std::sync::atomic::{AtomicBool, Ordering};
 
     use candle_core::Device;
+    use rth_models::model::PIXEL_MEAN;
     use rth_models::training::examples::Augmentation;
-    use rth_models::training::{read_log, train, Progress, TrainOptions, BEST_DIR, LOG_FILE};
+    use rth_models::training::{
+        read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR, LOG_FILE,
+    };
     use rth_models::{load_policy_dir, Frame, StepInput, StepMode};
 
     fn fixture() -> PathBuf {
@@ -217,6 +220,40 @@ mod runs {
         let from = run.initialized_from.expect("the parent is recorded");
         assert_eq!(from.path, parent_best.display().to_string());
         assert_eq!(from.training_run.unwrap().steps, 4);
+
+        // The mean frame belongs to the data: a fine-tune computes it from its own.
+        let weights_file = parent_best.join("model.safetensors");
+        let mut weights = candle_core::safetensors::load(&weights_file, &Device::Cpu).unwrap();
+        let data_mean = weights[PIXEL_MEAN].clone();
+        weights.insert(PIXEL_MEAN.into(), data_mean.zeros_like().unwrap());
+        candle_core::safetensors::save(&weights, &weights_file).unwrap();
+        let again = tempfile::tempdir().unwrap();
+        train(
+            TrainOptions {
+                init: Some(parent_best.clone()),
+                ..options(again.path(), 1, false)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let child_weights = candle_core::safetensors::load(
+            again.path().join(LAST_DIR).join("model.safetensors"),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let diff = (&child_weights[PIXEL_MEAN] - &data_mean)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            diff < 1e-6,
+            "the fine-tune's mean frame is its data's, off by {diff}"
+        );
 
         let untrained =
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("checkpoints/rth-tiny-untrained");
