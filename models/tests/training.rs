@@ -118,16 +118,8 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
     let mut opt = candle_nn::AdamW::new_lr(vars.values().cloned().collect(), 1e-3).unwrap();
     opt.step(&grads).unwrap();
     for (name, old) in names.iter().zip(before) {
-        let moved = (vars[*name].as_tensor() - old)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert!(
-            moved.to_scalar::<f32>().unwrap() > 0.0,
-            "{name} did not change"
-        );
+        let moved = rth_models::nn::max_abs_diff(vars[*name].as_tensor(), &old).unwrap();
+        assert!(moved > 0.0, "{name} did not change");
     }
     // The loss is a proper mean cross-entropy over the vocabulary.
     let l = loss.to_scalar::<f32>().unwrap();
@@ -142,6 +134,7 @@ mod runs {
 
     use candle_core::Device;
     use rth_models::model::PIXEL_MEAN;
+    use rth_models::nn::max_abs_diff;
     use rth_models::training::examples::Augmentation;
     use rth_models::training::{
         read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR, LOG_FILE,
@@ -242,14 +235,7 @@ mod runs {
             &Device::Cpu,
         )
         .unwrap();
-        let diff = (&child_weights[PIXEL_MEAN] - &data_mean)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&child_weights[PIXEL_MEAN], &data_mean).unwrap();
         assert!(
             diff < 1e-6,
             "the fine-tune's mean frame is its data's, off by {diff}"

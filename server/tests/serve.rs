@@ -195,6 +195,7 @@ async fn async_uses_the_previous_prediction_in_one_round_and_sync_takes_two() {
         step_index: 7,
         next_motion: "move arm up".into(),
         episode_id: "ep-1".into(),
+        correction: None,
     });
     let r = c.step(moved).await.unwrap().into_inner();
     assert_eq!((r.step_index, r.motion_used.as_str()), (7, "move arm up"));
@@ -559,7 +560,14 @@ async fn bad_inputs_get_clear_errors_and_the_server_keeps_serving() {
         .unwrap();
     assert_eq!(r.status(), 415);
     let huge = serde_json::json!({"task": "pick", "image_base64": "A".repeat(2 << 20)});
-    let r = http.post(&url).json(&huge).send().await.unwrap();
+    // The server answers 413 without reading the body and closes that
+    // connection, so the oversized request gets a connection of its own.
+    let r = reqwest::Client::new()
+        .post(&url)
+        .json(&huge)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 413);
     let r = http
         .post(&url)

@@ -395,14 +395,7 @@ mod tests {
             &Device::Cpu,
         )
         .unwrap();
-        let diff = (ours - served)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::nn::max_abs_diff(&ours, &served).unwrap();
         assert!(diff < 1e-6, "{diff}");
     }
 
