@@ -643,7 +643,11 @@ async fn overload_and_expired_deadlines_are_refused_and_counted() {
     let mut req = tonic::Request::new(step_req("late", pb::QueryingMode::Async));
     req.set_timeout(Duration::from_micros(500));
     let err = c.step(req).await.unwrap_err();
-    assert_eq!(err.code(), Code::DeadlineExceeded);
+    // Ours says DEADLINE_EXCEEDED; when tonic's own grpc-timeout layer fires
+    // first (a loaded machine), it answers CANCELLED "Timeout expired".
+    let timed_out = err.code() == Code::DeadlineExceeded
+        || (err.code() == Code::Cancelled && err.message().contains("Timeout expired"));
+    assert!(timed_out, "{err:?}");
     let http = reqwest::Client::new();
     let json = serde_json::json!({
         "task": "pick the red cube",
