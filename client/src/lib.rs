@@ -87,14 +87,17 @@ impl SessionStates {
         }
     }
 
+    fn get(&self, session_id: &str) -> Option<pb::AsyncState> {
+        self.0
+            .lock()
+            .expect("not poisoned")
+            .get(session_id)
+            .cloned()
+    }
+
     fn attach(&self, mut args: StepArgs) -> StepArgs {
         if args.resume.is_none() {
-            args.resume = self
-                .0
-                .lock()
-                .expect("not poisoned")
-                .get(&args.session_id)
-                .cloned();
+            args.resume = self.get(&args.session_id);
         }
         args
     }
@@ -164,12 +167,7 @@ impl Client {
 
     /// The state the last reply of `session_id` carried, if any.
     pub fn session_state(&self, session_id: &str) -> Option<pb::AsyncState> {
-        self.states
-            .0
-            .lock()
-            .expect("not poisoned")
-            .get(session_id)
-            .cloned()
+        self.states.get(session_id)
     }
 
     pub async fn step(&mut self, args: StepArgs) -> Result<StepResponse, Status> {

@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 import pytest
 
-from rth_client.client import RthClient
+from rth_client.client import RthClient, pb
 from rth_client.sim import TabletopEnv
 from rth_client.testing import free_port, running_server
 
@@ -34,11 +34,15 @@ def nginx_binary() -> str:
     return found
 
 
+def port(address: str) -> int:
+    return int(address.rsplit(":", 1)[1])
+
+
 def nginx_config(work: Path, listen_grpc: int, listen_http: int, replicas) -> Path:
     """deploy/nginx/rth.conf with loopback ports, inside a minimal nginx.conf."""
     conf = (DEPLOY / "nginx" / "rth.conf").read_text()
-    conf = re.sub(r"server rth-(\d+):50051", lambda m: f"server 127.0.0.1:{replicas[int(m[1])].grpc_port}", conf)
-    conf = re.sub(r"server rth-(\d+):8080", lambda m: f"server 127.0.0.1:{replicas[int(m[1])].http_port}", conf)
+    conf = re.sub(r"server rth-(\d+):50051", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].target)}", conf)
+    conf = re.sub(r"server rth-(\d+):8080", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].http_url)}", conf)
     conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{listen_grpc} http2;")
     conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{listen_http};")
     (work / "rth.conf").write_text(conf)
@@ -59,7 +63,7 @@ def where(replicas, session_id: str) -> list[int]:
         if r.process.poll() is not None:
             continue
         try:
-            r.stub.GetSession(r.pb.GetSessionRequest(session_id=session_id), timeout=5)
+            r.stub.GetSession(pb.GetSessionRequest(session_id=session_id), timeout=5)
             found.append(i)
         except grpc.RpcError as e:
             if e.code() != grpc.StatusCode.NOT_FOUND:
@@ -68,8 +72,6 @@ def where(replicas, session_id: str) -> list[int]:
 
 
 def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
-    from rth_client.client import pb
-
     nginx = nginx_binary()
     env = TabletopEnv()
     frame = env.reset(TASK, 0)
@@ -78,10 +80,6 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
     (tmp_path / "b").mkdir()
     with running_server(tmp_path / "a") as a, running_server(tmp_path / "b") as b:
         replicas = [a, b]
-        for r in replicas:
-            r.pb = pb
-            r.grpc_port = int(r.target.rsplit(":", 1)[1])
-            r.http_port = int(r.http_url.rsplit(":", 1)[1])
         lb_grpc, lb_http = free_port(), free_port()
         config = nginx_config(tmp_path, lb_grpc, lb_http, replicas)
         proxy = subprocess.Popen([nginx, "-c", str(config), "-e", str(tmp_path / "error.log")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
