@@ -31,6 +31,13 @@ if [ ! -x .venv/bin/python ]; then
 fi
 echo "== pip install client/python[test] loadtest[test] deploy/requirements-test.txt"
 .venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]" -r deploy/requirements-test.txt
+# openpi-client pins numpy < 2: its interop tests get a virtual environment of their own.
+if [ ! -x .venv-openpi/bin/python ]; then
+  echo "== python3 -m venv .venv-openpi"
+  python3 -m venv .venv-openpi
+fi
+echo "== pip install client/python client/python/tests-openpi/requirements.txt (.venv-openpi)"
+.venv-openpi/bin/pip install -q --disable-pip-version-check -e client/python -r client/python/tests-openpi/requirements.txt
 
 # Each stage prints how long it took, so a slow stage is easy to spot.
 stage() {
@@ -46,3 +53,4 @@ stage "cargo clippy" cargo clippy --workspace --all-targets -- -D warnings
 # package's binaries for its integration tests), which the Python tests run.
 stage "cargo test" cargo test --workspace
 stage "pytest" env MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests deploy/tests
+stage "pytest (openpi-client)" env MUJOCO_GL=egl .venv-openpi/bin/python -m pytest -q client/python/tests-openpi

@@ -16,6 +16,7 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+import websockets.sync.client
 
 from rth_client.client import RthClient, pb
 from rth_client.sim import TabletopEnv
@@ -94,6 +95,11 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
                     if proxy.poll() is not None or time.time() > deadline:
                         pytest.fail(f"nginx did not come up: {(tmp_path / 'error.log').read_text()[-2000:]}")
                     time.sleep(0.2)
+            # openpi clients' websockets pass through nginx: the server's msgpack
+            # metadata map arrives first.
+            with websockets.sync.client.connect(f"ws://127.0.0.1:{lb_http}/v1/openpi", max_size=None) as ws:
+                hello = ws.recv(timeout=10)
+                assert isinstance(hello, bytes) and (0x80 <= hello[0] <= 0x8F or hello[0] == 0xDE)
 
             for _ in range(3):
                 for s in SESSIONS:

@@ -19,12 +19,16 @@ impl Auth {
         !self.tokens.is_empty()
     }
 
-    /// Checks an `Authorization` header value.
+    /// Checks an `Authorization` header value: `Bearer <token>`, or
+    /// `Api-Key <token>` as openpi clients send it.
     pub fn allows(&self, header: Option<&str>) -> bool {
         if !self.enabled() {
             return true;
         }
-        let Some(token) = header.and_then(|h| h.strip_prefix("Bearer ")) else {
+        let Some(token) = header.and_then(|h| {
+            h.strip_prefix("Bearer ")
+                .or_else(|| h.strip_prefix("Api-Key "))
+        }) else {
             return false;
         };
         self.tokens
@@ -47,6 +51,8 @@ mod tests {
         assert!(auth.allows(Some("Bearer s3cret")));
         assert!(!auth.allows(Some("Bearer wrong")));
         assert!(!auth.allows(Some("s3cret")));
+        assert!(auth.allows(Some("Api-Key s3cret")));
+        assert!(!auth.allows(Some("Api-Key wrong")));
         assert!(!auth.allows(None));
         assert!(Auth::default().allows(None));
     }

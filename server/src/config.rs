@@ -53,6 +53,27 @@ pub struct ServerConfig {
     /// Comma-separated accepted bearer tokens; enables auth.
     #[arg(long, env = "RTH_AUTH_TOKENS", hide_env_values = true)]
     pub auth_tokens: Option<String>,
+    /// Also serve the openpi websocket protocol alone on this address, at the
+    /// root path where openpi clients connect (it is always at `/v1/openpi`
+    /// on the HTTP address).
+    #[arg(long, env = "RTH_OPENPI_ADDR")]
+    pub openpi_addr: Option<SocketAddr>,
+    /// Observation keys that may hold the camera frame, tried in order; a `/`
+    /// also reaches into nested dicts (`images/cam_high`).
+    #[arg(
+        long,
+        env = "RTH_OPENPI_IMAGE_KEYS",
+        value_delimiter = ',',
+        default_value = "observation/image,image"
+    )]
+    pub openpi_image_key: Vec<String>,
+    /// Observation key of the task instruction.
+    #[arg(long, env = "RTH_OPENPI_PROMPT_KEY", default_value = "prompt")]
+    pub openpi_prompt_key: String,
+    /// Querying mode of openpi steps whose observation names no `mode`
+    /// (async, sync or flat).
+    #[arg(long, env = "RTH_OPENPI_MODE", default_value = "async")]
+    pub openpi_mode: String,
 }
 
 impl ServerConfig {
@@ -87,6 +108,35 @@ impl ServerConfig {
             );
         }
         Ok(tokens)
+    }
+
+    /// How the openpi endpoint reads observations.
+    pub fn openpi(&self) -> anyhow::Result<crate::openpi::OpenpiConfig> {
+        let image: Vec<String> = self
+            .openpi_image_key
+            .iter()
+            .map(|k| k.trim().to_string())
+            .filter(|k| !k.is_empty())
+            .collect();
+        anyhow::ensure!(
+            !image.is_empty(),
+            "--openpi-image-key: name at least one key"
+        );
+        let prompt = self.openpi_prompt_key.trim().to_string();
+        anyhow::ensure!(!prompt.is_empty(), "--openpi-prompt-key: must not be empty");
+        let mode = match self.openpi_mode.as_str() {
+            "async" => crate::validation::Mode::Async,
+            "sync" => crate::validation::Mode::Sync,
+            "flat" => crate::validation::Mode::Flat,
+            other => anyhow::bail!(
+                "--openpi-mode: {other:?} is not async, sync or flat (fixed_frequency needs a \
+                 period: send mode and period in the observation)"
+            ),
+        };
+        Ok(crate::openpi::OpenpiConfig {
+            keys: crate::openpi::codec::ObservationKeys { image, prompt },
+            mode,
+        })
     }
 
     /// Settings for tests and embedding: loopback, ephemeral ports.

@@ -76,7 +76,7 @@ impl ServeError {
         }
     }
 
-    fn count(&self) {
+    pub(crate) fn count(&self) {
         metrics::counter!(crate::metrics::ERRORS, "code" => self.code_name()).increment(1);
     }
 }

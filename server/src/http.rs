@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRef, FromRequest, Multipart, Path, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -21,7 +21,9 @@ use tokio_stream::{Stream, StreamExt};
 use tracing::Instrument;
 
 use crate::app::{AppState, CorrectionRequest};
+use crate::auth::Auth;
 use crate::error::ServeError;
+use crate::openpi::{self, OpenpiConfig, OpenpiState};
 use crate::step::{check_deadline, run_step};
 use crate::validation::{check_id, validate_step, FrameInput, Mode, RawStep, ResumeState};
 
@@ -31,11 +33,27 @@ pub const OPENAPI: &str = include_str!("openapi.json");
 struct HttpState {
     app: Arc<AppState>,
     metrics: PrometheusHandle,
+    openpi: OpenpiState,
 }
 
-pub fn router(app: Arc<AppState>, metrics: PrometheusHandle) -> Router {
+impl FromRef<HttpState> for OpenpiState {
+    fn from_ref(s: &HttpState) -> Self {
+        s.openpi.clone()
+    }
+}
+
+pub fn router(app: Arc<AppState>, metrics: PrometheusHandle, openpi: Arc<OpenpiConfig>) -> Router {
     let limit = app.max_body_bytes;
-    let state = HttpState { app, metrics };
+    let auth = app.auth.clone();
+    let openpi = OpenpiState {
+        app: app.clone(),
+        config: openpi,
+    };
+    let state = HttpState {
+        app,
+        metrics,
+        openpi,
+    };
     let api = Router::new()
         .route("/v1/model", get(model))
         .route("/v1/label", post(label))
@@ -47,7 +65,8 @@ pub fn router(app: Arc<AppState>, metrics: PrometheusHandle) -> Router {
             put(set_correction).delete(clear_correction),
         )
         .route("/v1/sessions/{id}/events", get(events))
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_token));
+        .route("/v1/openpi", get(openpi::upgrade))
+        .route_layer(middleware::from_fn_with_state(auth, require_token));
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
@@ -58,12 +77,24 @@ pub fn router(app: Arc<AppState>, metrics: PrometheusHandle) -> Router {
         .with_state(state)
 }
 
-async fn require_token(State(s): State<HttpState>, request: Request, next: Next) -> Response {
+/// The openpi protocol alone at `/`, where openpi clients connect by default.
+pub fn openpi_root_router(app: Arc<AppState>, openpi: Arc<OpenpiConfig>) -> Router {
+    let auth = app.auth.clone();
+    Router::new()
+        .route("/", get(openpi::upgrade))
+        .route_layer(middleware::from_fn_with_state(auth, require_token))
+        .with_state(OpenpiState {
+            app,
+            config: openpi,
+        })
+}
+
+async fn require_token(State(auth): State<Auth>, request: Request, next: Next) -> Response {
     let header = request
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    if s.app.auth.allows(header) {
+    if auth.allows(header) {
         next.run(request).await
     } else {
         ServeError::Unauthenticated.into_response()

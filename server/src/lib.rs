@@ -17,6 +17,7 @@ pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
+pub mod openpi;
 pub mod recorder;
 pub mod sessions;
 pub mod step;
@@ -43,6 +44,8 @@ use crate::sessions::SessionStore;
 pub struct RunningServer {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
+    /// Where `--openpi-addr` serves the openpi protocol, when set.
+    pub openpi_addr: Option<SocketAddr>,
     pub app: Arc<AppState>,
     /// Set once gRPC health reports SERVING.
     serving: Arc<std::sync::atomic::AtomicBool>,
@@ -104,6 +107,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         },
     )?;
     let auth = Auth::new(config.tokens()?);
+    let openpi = Arc::new(config.openpi()?);
     let (shutdown, stop) = watch::channel(false);
     let app = Arc::new(AppState {
         policy,
@@ -124,6 +128,18 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         .with_context(|| format!("binding HTTP on {}", config.http_addr))?;
     let grpc_addr = grpc_listener.local_addr()?;
     let http_addr = http_listener.local_addr()?;
+    let openpi_listener = match config.openpi_addr {
+        Some(addr) => Some(
+            TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding openpi on {addr}"))?,
+        ),
+        None => None,
+    };
+    let openpi_addr = openpi_listener
+        .as_ref()
+        .map(TcpListener::local_addr)
+        .transpose()?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     // Both reflection versions: grpcurl 1.8 speaks v1alpha, newer tools v1.
@@ -170,22 +186,12 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             tracing::error!("gRPC server failed: {e}");
         }
     });
-    let router = http::router(app.clone(), metrics);
-    let mut http_stop = stop.clone();
-    let http_task = tokio::spawn(async move {
-        use axum::serve::ListenerExt;
-        let listener = http_listener.tap_io(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        let served = axum::serve(listener, router)
-            .with_graceful_shutdown(async move {
-                let _ = http_stop.wait_for(|s| *s).await;
-            })
-            .await;
-        if let Err(e) = served {
-            tracing::error!("HTTP server failed: {e}");
-        }
-    });
+    let router = http::router(app.clone(), metrics, openpi.clone());
+    let mut tasks = vec![serve_http(http_listener, router, stop.clone(), "HTTP")];
+    if let Some(listener) = openpi_listener {
+        let router = http::openpi_root_router(app.clone(), openpi);
+        tasks.push(serve_http(listener, router, stop.clone(), "openpi"));
+    }
     // Health turns SERVING once the model has warmed up.
     health
         .set_not_serving::<PolicyServer<grpc::GrpcService>>()
@@ -224,13 +230,40 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             }
         }
     });
-    tracing::info!(%grpc_addr, %http_addr, "serving");
+    tracing::info!(%grpc_addr, %http_addr, ?openpi_addr, "serving");
     Ok(RunningServer {
         grpc_addr,
         http_addr,
+        openpi_addr,
         app,
         serving,
         shutdown,
-        tasks: vec![grpc_task, http_task, health_task, sweep_task],
+        tasks: {
+            tasks.extend([grpc_task, health_task, sweep_task]);
+            tasks
+        },
+    })
+}
+
+/// Serves `router` on `listener` until the server stops.
+fn serve_http(
+    listener: TcpListener,
+    router: axum::Router,
+    mut stop: watch::Receiver<bool>,
+    name: &'static str,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        use axum::serve::ListenerExt;
+        let listener = listener.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        let served = axum::serve(listener, router)
+            .with_graceful_shutdown(async move {
+                let _ = stop.wait_for(|s| *s).await;
+            })
+            .await;
+        if let Err(e) = served {
+            tracing::error!("{name} server failed: {e}");
+        }
     })
 }

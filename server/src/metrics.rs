@@ -13,6 +13,7 @@ pub const QUEUE_DEPTH: &str = "rth_queue_depth";
 pub const ACTIVE_SESSIONS: &str = "rth_active_sessions";
 /// 1 when `/readyz` would answer ready, at the moment of the scrape.
 pub const READY: &str = "rth_ready";
+pub const OPENPI_CONNECTIONS: &str = "rth_openpi_connections";
 pub const DECODED_TOKENS: &str = "rth_decoded_tokens_total";
 pub const CORRECTIONS: &str = "rth_corrections_total";
 pub const DROPPED_EXPIRED: &str = "rth_dropped_expired_total";
@@ -56,6 +57,7 @@ fn register_at_zero() {
     ] {
         metrics::counter!(name).absolute(0);
     }
+    metrics::gauge!(OPENPI_CONNECTIONS).set(0.0);
     for code in crate::error::CODE_NAMES {
         metrics::counter!(ERRORS, "code" => *code).absolute(0);
     }
@@ -92,6 +94,11 @@ fn describe() {
     );
     describe_gauge!(ACTIVE_SESSIONS, Unit::Count, "Sessions not yet expired");
     describe_gauge!(READY, "1 when the server is ready for steps (as /readyz)");
+    describe_gauge!(
+        OPENPI_CONNECTIONS,
+        Unit::Count,
+        "Open openpi websocket connections"
+    );
     describe_counter!(DECODED_TOKENS, Unit::Count, "Tokens decoded");
     describe_counter!(CORRECTIONS, Unit::Count, "Corrected steps recorded");
     describe_counter!(
