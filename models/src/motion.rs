@@ -389,15 +389,16 @@ impl MotionLabeler {
                 action.len()
             )));
         }
+        // Every dimension, also those the labeler does not read (terminate).
+        if let Some((i, v)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ModelError::InvalidAction(format!(
+                "dimension {} is {v}, must be finite",
+                self.space.names()[i]
+            )));
+        }
         let mut strong: Vec<(f32, MotionComponent)> = Vec::new();
         for (index, d) in &self.dims {
             let v = action[*index];
-            if !v.is_finite() {
-                return Err(ModelError::InvalidAction(format!(
-                    "dimension {} is {v}, must be finite",
-                    d.name.name()
-                )));
-            }
             let magnitude = v.abs() / d.scale;
             if magnitude >= d.threshold && v != 0.0 {
                 strong.push((
@@ -541,6 +542,20 @@ mod tests {
             "move arm forward and left and close gripper"
         );
         assert_eq!(label(&[(Terminate, 1.0)]), "stop");
+    }
+
+    #[test]
+    fn non_finite_values_are_refused_in_every_dimension() {
+        use DimKind::*;
+        let mut a = action(&[(X, 0.05)]);
+        a[0] = f32::INFINITY;
+        let err = labeler().label(&a).unwrap_err().to_string();
+        assert!(err.contains("terminate is inf"), "{err}");
+        let err = labeler()
+            .label(&action(&[(Gripper, f32::NAN)]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("gripper is NaN"), "{err}");
     }
 
     #[test]

@@ -20,17 +20,17 @@ impl Auth {
     }
 
     /// Checks an `Authorization` header value: `Bearer <token>`, or
-    /// `Api-Key <token>` as openpi clients send it.
+    /// `Api-Key <token>` as openpi clients send it; the scheme in any case.
     pub fn allows(&self, header: Option<&str>) -> bool {
         if !self.enabled() {
             return true;
         }
-        let Some(token) = header.and_then(|h| {
-            h.strip_prefix("Bearer ")
-                .or_else(|| h.strip_prefix("Api-Key "))
-        }) else {
+        let Some((scheme, token)) = header.and_then(|h| h.trim().split_once(' ')) else {
             return false;
         };
+        if !(scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key")) {
+            return false;
+        }
         self.tokens
             .iter()
             .any(|t| constant_time_eq(t.as_bytes(), token.trim().as_bytes()))
@@ -52,6 +52,8 @@ mod tests {
         assert!(!auth.allows(Some("Bearer wrong")));
         assert!(!auth.allows(Some("s3cret")));
         assert!(auth.allows(Some("Api-Key s3cret")));
+        assert!(auth.allows(Some("bearer s3cret")) && auth.allows(Some("BEARER s3cret")));
+        assert!(!auth.allows(Some("Basic s3cret")));
         assert!(!auth.allows(Some("Api-Key wrong")));
         assert!(!auth.allows(None));
         assert!(Auth::default().allows(None));

@@ -50,7 +50,9 @@ pub struct ServerConfig {
     /// File with one accepted bearer token per line; enables auth.
     #[arg(long, env = "RTH_AUTH_TOKENS_FILE")]
     pub auth_tokens_file: Option<PathBuf>,
-    /// Comma-separated accepted bearer tokens; enables auth.
+    /// Comma-separated accepted bearer tokens; enables auth. A token given as
+    /// this flag is visible to every local user in /proc/PID/cmdline: prefer
+    /// --auth-tokens-file or the environment variable.
     #[arg(long, env = "RTH_AUTH_TOKENS", hide_env_values = true)]
     pub auth_tokens: Option<String>,
     /// Also serve the openpi websocket protocol alone on this address, at the

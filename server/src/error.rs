@@ -128,6 +128,12 @@ impl IntoResponse for ServeError {
             "error": { "code": self.code_name(), "message": self.to_string(), "field": field }
         });
         let mut response = (status, axum::Json(body)).into_response();
+        if let ServeError::Unauthenticated = self {
+            response.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
         if let ServeError::Overloaded { retry_after_ms } = self {
             let secs = retry_after_ms.div_ceil(1000).max(1);
             if let Ok(v) = secs.to_string().parse() {

@@ -107,6 +107,19 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         },
     )?;
     let auth = Auth::new(config.tokens()?);
+    if !auth.enabled() {
+        let exposed = [
+            Some(config.grpc_addr),
+            Some(config.http_addr),
+            config.openpi_addr,
+        ]
+        .into_iter()
+        .flatten()
+        .filter(|a| !a.ip().is_loopback());
+        for addr in exposed {
+            tracing::warn!(%addr, "listening beyond loopback with auth off: anyone who can reach it can drive the robot; set --auth-tokens-file");
+        }
+    }
     let openpi = Arc::new(config.openpi()?);
     let (shutdown, stop) = watch::channel(false);
     let app = Arc::new(AppState {

@@ -192,7 +192,7 @@ impl SessionStore {
         let before = sessions.len();
         sessions.retain(|_, s| {
             let idle = now.saturating_duration_since(*s.last_seen.lock().expect("not poisoned"));
-            idle < self.idle_timeout || Arc::strong_count(s) > 1
+            idle < self.idle_timeout || Arc::strong_count(s) > 1 || s.events.receiver_count() > 0
         });
         metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
         before - sessions.len()
@@ -214,6 +214,16 @@ mod tests {
         drop(held);
         assert_eq!(store.expire_idle(later), 1);
         assert!(store.is_empty());
+    }
+
+    #[test]
+    fn a_watched_session_does_not_expire() {
+        let store = SessionStore::new(Duration::from_secs(10));
+        let watch = store.get_or_create("watched").watch();
+        let later = Instant::now() + Duration::from_secs(11);
+        assert_eq!(store.expire_idle(later), 0);
+        drop(watch);
+        assert_eq!(store.expire_idle(later), 1);
     }
 
     #[tokio::test]

@@ -12,6 +12,9 @@ use crate::error::ServeError;
 pub const MAX_ID_LEN: usize = 128;
 pub const MAX_TASK_BYTES: usize = 1000;
 pub const MAX_PERIOD: u32 = 10_000;
+/// Highest step index a resumed session may carry: 3,500 years of steps at 10 Hz,
+/// and far enough from `u64::MAX` that counting on from it cannot overflow.
+pub const MAX_STEP_INDEX: u64 = 1 << 40;
 
 /// A frame as received, kept for the correction recording.
 #[derive(Debug, Clone)]
@@ -196,6 +199,16 @@ pub fn check_task(task: &str) -> Result<(), ServeError> {
     Ok(())
 }
 
+pub fn check_step_index(index: u64) -> Result<(), ServeError> {
+    if index > MAX_STEP_INDEX {
+        return Err(ServeError::invalid(
+            "resume.step_index",
+            format!("{index} is past the highest step index, {MAX_STEP_INDEX}"),
+        ));
+    }
+    Ok(())
+}
+
 /// Decodes and resizes a frame on a blocking thread.
 pub async fn frame_pixels(
     policy: &Arc<Policy>,
@@ -223,6 +236,7 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
     let mode = raw.mode.check_period()?;
     if let Some(r) = &raw.resume {
         check_id("resume.episode_id", &r.episode_id, false)?;
+        check_step_index(r.step_index)?;
         if !r.next_motion.is_empty() {
             policy
                 .labeler
@@ -273,6 +287,13 @@ mod tests {
             .to_string()
             .contains("task"));
         assert!(check_task("pick\u{0}").is_err());
+    }
+
+    #[test]
+    fn resumed_step_indexes_are_bounded() {
+        assert!(check_step_index(0).is_ok() && check_step_index(MAX_STEP_INDEX).is_ok());
+        let err = check_step_index(u64::MAX).unwrap_err().to_string();
+        assert!(err.contains("resume.step_index"), "{err}");
     }
 
     #[test]

@@ -692,10 +692,18 @@ async fn bearer_tokens_guard_both_apis_but_not_health() {
         .insert("authorization", "Bearer tok-2".parse().unwrap());
     assert!(c.get_model(req).await.is_ok());
     let http = reqwest::Client::new();
-    assert_eq!(
-        http.get(t.url("/v1/model")).send().await.unwrap().status(),
-        401
-    );
+    let refused = http.get(t.url("/v1/model")).send().await.unwrap();
+    assert_eq!(refused.status(), 401);
+    assert_eq!(refused.headers()["www-authenticate"], "Bearer");
+    for scheme in ["bearer", "BEARER", "Api-Key"] {
+        let r = http
+            .get(t.url("/v1/model"))
+            .header("authorization", format!("{scheme} tok-1"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "{scheme}");
+    }
     assert_eq!(
         http.get(t.url("/v1/model"))
             .bearer_auth("wrong")
