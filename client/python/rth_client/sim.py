@@ -54,17 +54,13 @@ def scene_xml(image_size: int) -> str:
 <mujoco model="rth_tabletop">
   <option timestep="{TIMESTEP}" gravity="0 0 -9.81" cone="elliptic" impratio="10"/>
   <visual><global offwidth="{max(image_size, 64)}" offheight="{max(image_size, 64)}"/>
-    <quality shadowsize="512"/></visual>
+    <quality shadowsize="0"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" width="64" height="64" rgb1=".55 .5 .45" rgb2=".5 .45 .4"/>
     <material name="table" texture="grid" texrepeat="4 4"/>
   </asset>
   <worldbody>
-    <!-- Straight down and shadow-casting: the hand's shadow marks the spot of
-         the table under it. Without it a high hand over the red cube looks
-         like a low hand over whatever lies behind, and the policy could not
-         tell when to come down. -->
-    <light pos="0 0 1.5" dir="0 0 -1" castshadow="true"/>
+    <light pos="0 0 1.5" dir="0 0 -1" castshadow="false"/>
     <geom name="table" type="plane" size="0.6 0.6 0.01" material="table"/>
     <geom name="plate" type="cylinder" size="0.05 0.002" pos="0.15 -0.15 0.002" rgba="0.95 0.95 0.9 1" contype="0" conaffinity="0"/>
     <!-- Framed on the workspace, so a 96-pixel frame shows the fingers and a
