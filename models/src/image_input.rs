@@ -10,6 +10,21 @@ use crate::error::{ModelError, Result};
 
 /// Largest accepted side of an input frame, in pixels.
 pub const MAX_FRAME_SIDE: u32 = 4096;
+/// Most pixels an input frame may have (2560×1440 fits, 4K does not). Decoding
+/// costs by the pixel, however small the file: a 49 kB PNG of 4096×4096 took
+/// 230 ms, so frames are measured from their header before any decoding.
+pub const MAX_FRAME_PIXELS: u64 = 1 << 22;
+
+fn check_pixels(width: u32, height: u32) -> Result<()> {
+    let pixels = width as u64 * height as u64;
+    if pixels > MAX_FRAME_PIXELS {
+        return Err(invalid(format!(
+            "{width}x{height} is {pixels} pixels, more than the {MAX_FRAME_PIXELS} accepted; \
+             downscale on the robot (the model sees a small square frame)"
+        )));
+    }
+    Ok(())
+}
 
 /// One camera frame as it comes off the wire.
 #[derive(Debug, Clone, Copy)]
@@ -35,9 +50,12 @@ pub fn decode_frame(frame: Frame<'_>) -> Result<RgbImage> {
             if bytes.is_empty() {
                 return Err(invalid("image bytes are empty"));
             }
-            let mut reader = ImageReader::new(Cursor::new(bytes))
-                .with_guessed_format()
-                .map_err(|e| invalid(format!("cannot read image: {e}")))?;
+            let open = || {
+                ImageReader::new(Cursor::new(bytes))
+                    .with_guessed_format()
+                    .map_err(|e| invalid(format!("cannot read image: {e}")))
+            };
+            let mut reader = open()?;
             match reader.format() {
                 Some(ImageFormat::Png | ImageFormat::Jpeg) => {}
                 Some(other) => {
@@ -51,6 +69,10 @@ pub fn decode_frame(frame: Frame<'_>) -> Result<RgbImage> {
                     ))
                 }
             }
+            let (width, height) = open()?
+                .into_dimensions()
+                .map_err(|e| invalid(format!("corrupt image header: {e}")))?;
+            check_pixels(width, height)?;
             let mut limits = image::Limits::default();
             limits.max_image_width = Some(MAX_FRAME_SIDE);
             limits.max_image_height = Some(MAX_FRAME_SIDE);
@@ -76,6 +98,7 @@ pub fn decode_frame(frame: Frame<'_>) -> Result<RgbImage> {
                     "raw RGB8 frame {width}x{height} is larger than {MAX_FRAME_SIDE}x{MAX_FRAME_SIDE}"
                 )));
             }
+            check_pixels(width, height)?;
             let expected = width as usize * height as usize * 3;
             if data.len() != expected {
                 return Err(invalid(format!(
@@ -161,6 +184,28 @@ mod tests {
                 .unwrap(),
             1.0
         );
+    }
+
+    #[test]
+    fn frames_over_the_pixel_limit_are_refused_from_their_header() {
+        // A flat PNG is small to send however many pixels it has.
+        let big = RgbImage::from_pixel(4096, 4096, image::Rgb([9, 9, 9]));
+        let mut bytes = Cursor::new(Vec::new());
+        big.write_to(&mut bytes, ImageFormat::Png).unwrap();
+        let err = decode_frame(Frame::Encoded(bytes.get_ref()))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("4096x4096 is 16777216 pixels"), "{err}");
+        let raw = vec![0u8; 2100 * 2100 * 3];
+        let err = decode_frame(Frame::Rgb8 {
+            data: &raw,
+            width: 2100,
+            height: 2100,
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("more than the 4194304 accepted"), "{err}");
+        assert!(decode_frame(Frame::Encoded(&png(2560, 1440))).is_ok());
     }
 
     #[test]

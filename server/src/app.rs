@@ -182,7 +182,7 @@ impl AppState {
         let now = Instant::now();
         let correction =
             self.checked_correction(["motion", "free_text", "expire_after_seconds"], &req, now)?;
-        let session = self.sessions.get_or_create(&req.session_id);
+        let session = self.sessions.get_or_create(&req.session_id)?;
         let view = correction_view(&session.id, Some(&correction), now);
         session.state.lock().expect("not poisoned").correction = Some(correction);
         tracing::info!(session = %session.id, motion = %view.motion, "correction set");

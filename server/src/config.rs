@@ -37,6 +37,10 @@ pub struct ServerConfig {
     /// Sessions idle longer than this are dropped, in seconds.
     #[arg(long, env = "RTH_SESSION_IDLE_SECS", default_value_t = 600)]
     pub session_idle_secs: u64,
+    /// Most live sessions; a step, correction or watch for a new one beyond
+    /// this gets RESOURCE_EXHAUSTED / 429.
+    #[arg(long, env = "RTH_MAX_SESSIONS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_sessions: u64,
     /// Where corrected steps are recorded; a relative path is taken from the
     /// directory the server starts in (the log names the absolute path).
     #[arg(long, env = "RTH_CORRECTIONS", default_value = "corrections.rthc")]

@@ -18,6 +18,8 @@ pub enum ServeError {
     Unauthenticated,
     #[error("the scheduler queue is full; retry after {retry_after_ms} ms")]
     Overloaded { retry_after_ms: u64 },
+    #[error("the server holds its most sessions ({0}, --max-sessions); an idle one expires after --session-idle-secs")]
+    TooManySessions(usize),
     #[error("the request's deadline passed before the model could run it")]
     DeadlineExceeded,
     #[error("{0}")]
@@ -67,7 +69,7 @@ impl ServeError {
             ServeError::InvalidArgument { .. } => "invalid_argument",
             ServeError::NotFound(_) => "not_found",
             ServeError::Unauthenticated => "unauthenticated",
-            ServeError::Overloaded { .. } => "resource_exhausted",
+            ServeError::Overloaded { .. } | ServeError::TooManySessions(_) => "resource_exhausted",
             ServeError::DeadlineExceeded => "deadline_exceeded",
             ServeError::Unavailable(_) => "unavailable",
             ServeError::UnsupportedMediaType(_) => "unsupported_media_type",
@@ -99,6 +101,7 @@ impl From<ServeError> for tonic::Status {
                 }
                 status
             }
+            ServeError::TooManySessions(_) => tonic::Status::resource_exhausted(message),
             ServeError::DeadlineExceeded => tonic::Status::deadline_exceeded(message),
             ServeError::Unavailable(_) => tonic::Status::unavailable(message),
             ServeError::Internal(_) => tonic::Status::internal(message),
@@ -113,7 +116,9 @@ impl IntoResponse for ServeError {
             ServeError::InvalidArgument { .. } => StatusCode::BAD_REQUEST,
             ServeError::NotFound(_) => StatusCode::NOT_FOUND,
             ServeError::Unauthenticated => StatusCode::UNAUTHORIZED,
-            ServeError::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Overloaded { .. } | ServeError::TooManySessions(_) => {
+                StatusCode::TOO_MANY_REQUESTS
+            }
             ServeError::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,

@@ -307,7 +307,7 @@ impl Policy for GrpcService {
         crate::validation::check_id("session_id", &id, true)?;
         let events = self
             .app
-            .until_stopped(self.app.sessions.get_or_create(&id).watch())
+            .until_stopped(self.app.sessions.get_or_create(&id)?.watch())
             .map(|e| Ok(session_event(e)));
         Ok(Response::new(Box::pin(events)))
     }

@@ -421,7 +421,7 @@ async fn events(
     check_id("session_id", &id, true)?;
     let stream = s
         .app
-        .until_stopped(s.app.sessions.get_or_create(&id).watch())
+        .until_stopped(s.app.sessions.get_or_create(&id)?.watch())
         .map(|e| {
             let name = if e.snapshot { "snapshot" } else { "step" };
             Ok(Event::default()

@@ -125,7 +125,10 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let app = Arc::new(AppState {
         policy,
         engine,
-        sessions: SessionStore::new(Duration::from_secs(config.session_idle_secs)),
+        sessions: SessionStore::new(
+            Duration::from_secs(config.session_idle_secs),
+            config.max_sessions as usize,
+        ),
         recorder: CorrectionRecorder::open(&config.corrections)?,
         auth: auth.clone(),
         default_deadline: config.default_deadline(),

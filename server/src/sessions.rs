@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tokio::sync::broadcast;
 
+use crate::error::ServeError;
+
 /// An operator's motion override.
 #[derive(Debug, Clone)]
 pub struct Correction {
@@ -85,13 +87,30 @@ pub struct Session {
     pub step_lock: tokio::sync::Mutex<()>,
     /// Never held across an await.
     pub state: Mutex<SessionState>,
-    pub events: broadcast::Sender<SessionEvent>,
+    /// Made by the first watcher: 256 event slots are most of a session's
+    /// memory, and most sessions are never watched.
+    events: Mutex<Option<broadcast::Sender<SessionEvent>>>,
     last_seen: Mutex<Instant>,
 }
 
 impl Session {
     pub fn touch(&self) {
         *self.last_seen.lock().expect("not poisoned") = Instant::now();
+    }
+
+    /// Tells the session's watchers, if it has any, about a step.
+    pub fn publish(&self, event: SessionEvent) {
+        if let Some(events) = self.events.lock().expect("not poisoned").as_ref() {
+            let _ = events.send(event);
+        }
+    }
+
+    fn watchers(&self) -> usize {
+        self.events
+            .lock()
+            .expect("not poisoned")
+            .as_ref()
+            .map_or(0, broadcast::Sender::receiver_count)
     }
 
     /// The session's state as the first event a watcher gets.
@@ -116,8 +135,13 @@ impl Session {
     /// The snapshot, then every step as it happens.
     pub fn watch(&self) -> impl tokio_stream::Stream<Item = SessionEvent> + Send + 'static {
         use tokio_stream::StreamExt;
-        let updates = tokio_stream::wrappers::BroadcastStream::new(self.events.subscribe())
-            .filter_map(|e| e.ok());
+        let receiver = self
+            .events
+            .lock()
+            .expect("not poisoned")
+            .get_or_insert_with(|| broadcast::channel(256).0)
+            .subscribe();
+        let updates = tokio_stream::wrappers::BroadcastStream::new(receiver).filter_map(|e| e.ok());
         let first = self.snapshot_event(Instant::now(), crate::step::unix_us());
         tokio_stream::once(first).chain(updates)
     }
@@ -144,18 +168,24 @@ pub fn correction_view(session_id: &str, c: Option<&Correction>, now: Instant) -
 pub struct SessionStore {
     sessions: Mutex<HashMap<String, Arc<Session>>>,
     idle_timeout: Duration,
+    max_sessions: usize,
 }
 
 impl SessionStore {
-    pub fn new(idle_timeout: Duration) -> Self {
+    pub fn new(idle_timeout: Duration, max_sessions: usize) -> Self {
         Self {
             sessions: Mutex::new(HashMap::new()),
             idle_timeout,
+            max_sessions,
         }
     }
 
-    pub fn get_or_create(&self, id: &str) -> Arc<Session> {
+    /// The session, made if it is new and there is room for it.
+    pub fn get_or_create(&self, id: &str) -> Result<Arc<Session>, ServeError> {
         let mut sessions = self.sessions.lock().expect("not poisoned");
+        if sessions.len() >= self.max_sessions && !sessions.contains_key(id) {
+            return Err(ServeError::TooManySessions(self.max_sessions));
+        }
         let session = sessions
             .entry(id.to_string())
             .or_insert_with(|| {
@@ -163,14 +193,14 @@ impl SessionStore {
                     id: id.to_string(),
                     step_lock: tokio::sync::Mutex::new(()),
                     state: Mutex::new(SessionState::default()),
-                    events: broadcast::channel(256).0,
+                    events: Mutex::new(None),
                     last_seen: Mutex::new(Instant::now()),
                 })
             })
             .clone();
         metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
         session.touch();
-        session
+        Ok(session)
     }
 
     pub fn get(&self, id: &str) -> Option<Arc<Session>> {
@@ -192,7 +222,7 @@ impl SessionStore {
         let before = sessions.len();
         sessions.retain(|_, s| {
             let idle = now.saturating_duration_since(*s.last_seen.lock().expect("not poisoned"));
-            idle < self.idle_timeout || Arc::strong_count(s) > 1 || s.events.receiver_count() > 0
+            idle < self.idle_timeout || Arc::strong_count(s) > 1 || s.watchers() > 0
         });
         metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
         before - sessions.len()
@@ -205,9 +235,9 @@ mod tests {
 
     #[test]
     fn idle_sessions_expire_and_busy_ones_stay() {
-        let store = SessionStore::new(Duration::from_secs(10));
-        let held = store.get_or_create("a");
-        store.get_or_create("b");
+        let store = SessionStore::new(Duration::from_secs(10), 100);
+        let held = store.get_or_create("a").unwrap();
+        store.get_or_create("b").unwrap();
         let later = Instant::now() + Duration::from_secs(11);
         assert_eq!(store.expire_idle(later), 1);
         assert!(store.get("a").is_some() && store.get("b").is_none());
@@ -217,9 +247,22 @@ mod tests {
     }
 
     #[test]
+    fn sessions_are_capped_but_known_ones_are_still_served() {
+        let store = SessionStore::new(Duration::from_secs(10), 2);
+        store.get_or_create("a").unwrap();
+        store.get_or_create("b").unwrap();
+        let Err(err) = store.get_or_create("c") else {
+            panic!("a third session was made")
+        };
+        assert_eq!(err.code_name(), "resource_exhausted");
+        assert!(err.to_string().contains("--max-sessions"), "{err}");
+        assert!(store.get_or_create("a").is_ok());
+    }
+
+    #[test]
     fn a_watched_session_does_not_expire() {
-        let store = SessionStore::new(Duration::from_secs(10));
-        let watch = store.get_or_create("watched").watch();
+        let store = SessionStore::new(Duration::from_secs(10), 100);
+        let watch = store.get_or_create("watched").unwrap().watch();
         let later = Instant::now() + Duration::from_secs(11);
         assert_eq!(store.expire_idle(later), 0);
         drop(watch);
@@ -229,14 +272,14 @@ mod tests {
     #[tokio::test]
     async fn watchers_get_a_snapshot_then_every_step() {
         use tokio_stream::StreamExt;
-        let store = SessionStore::new(Duration::from_secs(10));
-        let session = store.get_or_create("w");
+        let store = SessionStore::new(Duration::from_secs(10), 100);
+        let session = store.get_or_create("w").unwrap();
         let mut events = Box::pin(session.watch());
         assert!(events.next().await.unwrap().snapshot);
         let mut step = session.snapshot_event(Instant::now(), 0);
         step.snapshot = false;
         step.step_index = 4;
-        session.events.send(step).unwrap();
+        session.publish(step);
         let got = tokio::time::timeout(Duration::from_secs(5), events.next())
             .await
             .unwrap()

@@ -147,7 +147,7 @@ pub async fn run_step(
     deadline: Duration,
 ) -> Result<StepOutcome, ServeError> {
     let started = Instant::now();
-    let session = app.sessions.get_or_create(&step.session_id);
+    let session = app.sessions.get_or_create(&step.session_id)?;
     let _in_order = session.step_lock.lock().await;
     // Read the session; nothing is written back unless the step succeeds.
     let (step_index, previous, last_predicted, correction) = {
@@ -276,7 +276,7 @@ pub async fn run_step(
             }
         })
     };
-    let _ = session.events.send(SessionEvent {
+    session.publish(SessionEvent {
         session_id: step.session_id.clone(),
         episode_id: step.episode_id.clone(),
         step_index,

@@ -209,12 +209,26 @@ pub fn check_step_index(index: u64) -> Result<(), ServeError> {
     Ok(())
 }
 
+/// Frames decoded at once: one per core, so a burst of large frames queues
+/// here instead of taking every core from the model thread.
+fn decode_slots() -> &'static tokio::sync::Semaphore {
+    static SLOTS: std::sync::OnceLock<tokio::sync::Semaphore> = std::sync::OnceLock::new();
+    SLOTS.get_or_init(|| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        tokio::sync::Semaphore::new(cores)
+    })
+}
+
 /// Decodes and resizes a frame on a blocking thread.
 pub async fn frame_pixels(
     policy: &Arc<Policy>,
     frame: FrameInput,
 ) -> Result<(FrameInput, Tensor), ServeError> {
     let policy = policy.clone();
+    let _slot = decode_slots()
+        .acquire()
+        .await
+        .map_err(|_| ServeError::Internal("decode slots closed".into()))?;
     tokio::task::spawn_blocking(move || {
         let pixels = policy.frame_pixels(frame.as_frame());
         (frame, pixels)

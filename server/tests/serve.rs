@@ -749,3 +749,34 @@ async fn bearer_tokens_guard_both_apis_but_not_health() {
     );
     t.server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn new_sessions_beyond_the_cap_are_refused_and_known_ones_go_on() {
+    let t = TestServer::start(|cfg| cfg.max_sessions = 1).await;
+    let mut c = t.grpc().await;
+    c.step(step_req("robot-a", pb::QueryingMode::Async))
+        .await
+        .unwrap();
+    let err = c
+        .step(step_req("robot-b", pb::QueryingMode::Async))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted);
+    assert!(
+        err.message().contains("--max-sessions"),
+        "{}",
+        err.message()
+    );
+    let http = reqwest::Client::new();
+    let r = http
+        .put(t.url("/v1/sessions/robot-c/correction"))
+        .json(&serde_json::json!({ "motion": "move arm up" }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 429);
+    c.step(step_req("robot-a", pb::QueryingMode::Async))
+        .await
+        .unwrap();
+    t.server.shutdown().await;
+}
