@@ -59,74 +59,87 @@ pub fn encode_record(record: &CorrectionRecord) -> Vec<u8> {
     out
 }
 
-/// The records of a recording and how many trailing bytes were a torn record.
+/// The records of a recording, with what could not be read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectionLog {
     pub records: Vec<CorrectionRecord>,
-    /// Byte length of the valid prefix (magic plus whole records).
+    /// Byte length of the prefix up to the end of the last whole record.
     pub valid_len: u64,
     pub torn_tail_bytes: u64,
+    /// Byte ranges `(start, len)` before the last record that held no
+    /// readable record (a write cut short, bit rot); the records around them
+    /// are kept.
+    pub damaged: Vec<(u64, u64)>,
 }
 
-/// Parses a whole recording. A last record that is cut short or fails its
-/// checksum is a torn tail: skipped and reported. A bad record followed by
-/// more data is corruption and an error.
+/// The record starting at `bytes[0]` and its encoded length, if one does.
+fn record_at(bytes: &[u8]) -> Option<(CorrectionRecord, usize)> {
+    let header = bytes.get(..8)?;
+    let len = u32::from_le_bytes(header[..4].try_into().expect("4 bytes")) as usize;
+    let crc = u32::from_le_bytes(header[4..8].try_into().expect("4 bytes"));
+    if len > MAX_RECORD_BYTES {
+        return None;
+    }
+    let payload = bytes.get(8..8 + len)?;
+    // The cheap test first: resynchronizing tries every byte offset.
+    if payload.len() < 5 || payload[4] != b'{' || crc32fast::hash(payload) != crc {
+        return None;
+    }
+    decode_payload(payload).ok().map(|r| (r, 8 + len))
+}
+
+/// Parses a whole recording. Bytes after the last whole record that hold no
+/// record are a torn tail (a crash mid-append): skipped and reported. Damage
+/// followed by more records is skipped by finding the next record that
+/// checks out, and reported in `damaged`; no readable record is lost to it.
 pub fn parse_corrections(bytes: &[u8]) -> Result<CorrectionLog> {
     let bad = |m: String| ModelError::Checkpoint(format!("correction recording: {m}"));
+    let mut log = CorrectionLog {
+        records: vec![],
+        valid_len: 0,
+        torn_tail_bytes: 0,
+        damaged: vec![],
+    };
     if bytes.is_empty() {
-        return Ok(CorrectionLog {
-            records: vec![],
-            valid_len: 0,
-            torn_tail_bytes: 0,
-        });
+        return Ok(log);
     }
     if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
         if MAGIC.starts_with(bytes) {
-            return Ok(CorrectionLog {
-                records: vec![],
-                valid_len: 0,
-                torn_tail_bytes: bytes.len() as u64,
-            });
+            log.torn_tail_bytes = bytes.len() as u64;
+            return Ok(log);
         }
         return Err(bad("file does not start with RTHCOR01".into()));
     }
-    let mut records = Vec::new();
     let mut at = MAGIC.len();
+    log.valid_len = at as u64;
     while at < bytes.len() {
-        let rest = &bytes[at..];
-        let torn = || CorrectionLog {
-            records: Vec::new(),
-            valid_len: at as u64,
-            torn_tail_bytes: rest.len() as u64,
-        };
-        if rest.len() < 8 {
-            return Ok(CorrectionLog { records, ..torn() });
+        if let Some((record, len)) = record_at(&bytes[at..]) {
+            log.records.push(record);
+            at += len;
+            log.valid_len = at as u64;
+            continue;
         }
-        let len = u32::from_le_bytes(rest[..4].try_into().expect("4 bytes")) as usize;
-        let crc = u32::from_le_bytes(rest[4..8].try_into().expect("4 bytes"));
-        if len > MAX_RECORD_BYTES {
-            return Err(bad(format!("record at byte {at} claims {len} bytes")));
-        }
-        if rest.len() < 8 + len {
-            return Ok(CorrectionLog { records, ..torn() });
-        }
-        let payload = &rest[8..8 + len];
-        let last = rest.len() == 8 + len;
-        if crc32fast::hash(payload) != crc {
-            if last {
-                return Ok(CorrectionLog { records, ..torn() });
+        match (at + 1..bytes.len()).find(|&i| record_at(&bytes[i..]).is_some()) {
+            Some(next) => {
+                log.damaged.push((at as u64, (next - at) as u64));
+                at = next;
             }
-            return Err(bad(format!("record at byte {at} fails its checksum")));
+            None => {
+                log.torn_tail_bytes = (bytes.len() - at) as u64;
+                break;
+            }
         }
-        records
-            .push(decode_payload(payload).map_err(|m| bad(format!("record at byte {at}: {m}")))?);
-        at += 8 + len;
     }
-    Ok(CorrectionLog {
-        records,
-        valid_len: at as u64,
-        torn_tail_bytes: 0,
-    })
+    Ok(log)
+}
+
+/// A recording of exactly these records, as [`parse_corrections`] reads it.
+pub fn encode_recording(records: &[CorrectionRecord]) -> Vec<u8> {
+    let mut out = MAGIC.to_vec();
+    for r in records {
+        out.extend(encode_record(r));
+    }
+    out
 }
 
 fn decode_payload(payload: &[u8]) -> std::result::Result<CorrectionRecord, String> {
@@ -211,11 +224,35 @@ mod tests {
     }
 
     #[test]
-    fn corruption_before_the_end_is_an_error() {
-        let mut bytes = file(3);
-        bytes[MAGIC.len() + 20] ^= 0xff;
-        let err = parse_corrections(&bytes).unwrap_err().to_string();
-        assert!(err.contains("checksum"), "{err}");
+    fn damage_before_the_end_loses_no_other_record() {
+        // A flipped byte inside record 1 of 4.
+        let mut bytes = file(4);
+        let one = file(1).len();
+        bytes[one + 20] ^= 0xff;
+        let log = parse_corrections(&bytes).unwrap();
+        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
+        assert_eq!(steps, vec![0, 2, 3]);
+        assert_eq!(
+            log.damaged,
+            vec![(one as u64, (file(2).len() - one) as u64)]
+        );
+        assert_eq!(
+            (log.valid_len as usize, log.torn_tail_bytes),
+            (bytes.len(), 0)
+        );
+        // A partial record (a full disk cut the write) with whole ones after it.
+        let mut bytes = file(2);
+        bytes.extend_from_slice(&encode_record(&record(7))[..50]);
+        bytes.extend(encode_record(&record(8)));
+        let log = parse_corrections(&bytes).unwrap();
+        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
+        assert_eq!(steps, vec![0, 1, 8]);
+        assert_eq!(log.damaged, vec![(file(2).len() as u64, 50)]);
+        assert_eq!(encode_recording(&log.records), {
+            let mut clean = file(2);
+            clean.extend(encode_record(&record(8)));
+            clean
+        });
         assert!(parse_corrections(b"NOTMAGIC....").is_err());
     }
 }

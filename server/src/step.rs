@@ -348,7 +348,11 @@ async fn record_correction(
     tokio::task::spawn_blocking(move || app.recorder.append(&record))
         .await
         .map_err(|e| ServeError::Internal(format!("recording task failed: {e}")))?
-        .map_err(|e| ServeError::Internal(format!("cannot record the correction: {e}")))?;
+        .map_err(|e| {
+            ServeError::Unavailable(format!(
+                "the corrected step could not be recorded ({e}); it is not acknowledged"
+            ))
+        })?;
     metrics::counter!(m::CORRECTIONS).increment(1);
     Ok(())
 }
