@@ -60,7 +60,7 @@ impl StepArgs {
                 image: Some(pb::frame::Image::Encoded(self.frame)),
             }),
             mode: self.mode as i32,
-            period: self.period,
+            period: self.period.into(),
             client_time_unix_us: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_micros() as u64),
@@ -212,7 +212,7 @@ impl Client {
             pb::SetCorrectionRequest {
                 session_id: session_id.into(),
                 motion: motion.into(),
-                expire_after_steps,
+                expire_after_steps: expire_after_steps.into(),
                 expire_after_seconds,
                 free_text: false,
             },

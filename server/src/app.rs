@@ -31,13 +31,15 @@ pub struct AppState {
 pub struct CorrectionRequest {
     pub session_id: String,
     pub motion: String,
-    pub expire_after_steps: u32,
+    pub expire_after_steps: u64,
     pub expire_after_seconds: f64,
     pub free_text: bool,
 }
 
 pub const MAX_CORRECTION_BYTES: usize = 200;
 pub const MAX_CORRECTION_SECONDS: f64 = 24.0 * 3600.0;
+/// A day of steps at 10 Hz, and then some.
+pub const MAX_CORRECTION_STEPS: u64 = 1_000_000;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct SessionView {
@@ -111,11 +113,11 @@ impl AppState {
     /// seconds fields in errors.
     fn checked_correction(
         &self,
-        fields: [&'static str; 3],
+        fields: [&'static str; 4],
         req: &CorrectionRequest,
         now: Instant,
     ) -> Result<Correction, ServeError> {
-        let [motion_field, free_text_field, seconds_field] = fields;
+        let [motion_field, free_text_field, steps_field, seconds_field] = fields;
         let motion = req.motion.trim();
         if motion.is_empty() {
             return Err(ServeError::invalid(motion_field, "is empty"));
@@ -144,9 +146,21 @@ impl AppState {
                 format!("must be in 0..={MAX_CORRECTION_SECONDS}"),
             ));
         }
+        let steps = u32::try_from(req.expire_after_steps)
+            .ok()
+            .filter(|s| u64::from(*s) <= MAX_CORRECTION_STEPS)
+            .ok_or_else(|| {
+                ServeError::invalid(
+                    steps_field,
+                    format!(
+                        "{} is more than {MAX_CORRECTION_STEPS} steps",
+                        req.expire_after_steps
+                    ),
+                )
+            })?;
         Ok(Correction {
             motion,
-            steps_left: (req.expire_after_steps > 0).then_some(req.expire_after_steps),
+            steps_left: (steps > 0).then_some(steps),
             expires_at: (secs > 0.0).then(|| now + Duration::from_secs_f64(secs)),
         })
     }
@@ -162,7 +176,7 @@ impl AppState {
         let req = CorrectionRequest {
             session_id: session_id.to_string(),
             motion: carried.motion.clone(),
-            expire_after_steps: carried.steps_left,
+            expire_after_steps: carried.steps_left.into(),
             expire_after_seconds: carried.seconds_left,
             free_text: self.allow_free_text_corrections,
         };
@@ -170,6 +184,7 @@ impl AppState {
             [
                 "resume.correction.motion",
                 "resume.correction.motion",
+                "resume.correction.steps_left",
                 "resume.correction.seconds_left",
             ],
             &req,
@@ -180,8 +195,16 @@ impl AppState {
     pub fn set_correction(&self, req: CorrectionRequest) -> Result<CorrectionView, ServeError> {
         check_id("session_id", &req.session_id, true)?;
         let now = Instant::now();
-        let correction =
-            self.checked_correction(["motion", "free_text", "expire_after_seconds"], &req, now)?;
+        let correction = self.checked_correction(
+            [
+                "motion",
+                "free_text",
+                "expire_after_steps",
+                "expire_after_seconds",
+            ],
+            &req,
+            now,
+        )?;
         let session = self.sessions.get_or_create(&req.session_id)?;
         let view = correction_view(&session.id, Some(&correction), now);
         session.state.lock().expect("not poisoned").correction = Some(correction);

@@ -52,7 +52,7 @@ fn frame_input(frame: Option<pb::Frame>) -> Result<Option<FrameInput>, ServeErro
     }
 }
 
-fn mode_of(mode: i32, period: u32) -> Result<Mode, ServeError> {
+fn mode_of(mode: i32, period: u64) -> Result<Mode, ServeError> {
     use pb::QueryingMode as Q;
     match Q::try_from(mode) {
         Ok(Q::Unspecified | Q::Async) => Ok(Mode::Async),

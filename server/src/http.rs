@@ -244,7 +244,7 @@ struct StepJson {
     #[serde(default)]
     mode: String,
     #[serde(default)]
-    period: u32,
+    period: u64,
     image_base64: Option<String>,
     raw: Option<RawJson>,
     #[serde(default)]
@@ -333,8 +333,7 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
             .parse()
             .map_err(|_| ServeError::invalid(name, format!("{t:?} is not a number")))
     };
-    let period = u32::try_from(number("period")?)
-        .map_err(|_| ServeError::invalid("period", "is too large"))?;
+    let period = number("period")?;
     Ok(RawStep {
         session_id,
         task: text("task")?,
@@ -385,7 +384,7 @@ async fn step(
 struct CorrectionBody {
     motion: String,
     #[serde(default)]
-    expire_after_steps: u32,
+    expire_after_steps: u64,
     #[serde(default)]
     expire_after_seconds: f64,
     #[serde(default)]

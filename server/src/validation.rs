@@ -74,12 +74,12 @@ pub enum Mode {
 
 impl Mode {
     /// From a mode name and a period (for fixed frequency).
-    pub fn parse(name: &str, period: u32) -> Result<Self, ServeError> {
+    pub fn parse(name: &str, period: u64) -> Result<Self, ServeError> {
         let mode = match name {
             "" | "async" => Mode::Async,
             "sync" => Mode::Sync,
             "flat" => Mode::Flat,
-            "fixed_frequency" => Mode::FixedFrequency(period),
+            "fixed_frequency" => Mode::FixedFrequency(u32::try_from(period).unwrap_or(u32::MAX)),
             other => {
                 return Err(ServeError::invalid(
                     "mode",

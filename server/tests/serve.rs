@@ -780,3 +780,38 @@ async fn new_sessions_beyond_the_cap_are_refused_and_known_ones_go_on() {
         .unwrap();
     t.server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wire_integers_out_of_range_are_refused_by_name_not_truncated() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    let err = c
+        .set_correction(pb::SetCorrectionRequest {
+            session_id: "robot-a".into(),
+            motion: "move arm up".into(),
+            expire_after_steps: 1_000_000_000_000,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().starts_with("expire_after_steps:"),
+        "{}",
+        err.message()
+    );
+    let mut req = step_req("robot-a", pb::QueryingMode::FixedFrequency);
+    req.period = 1 << 40;
+    let err = c.step(req).await.unwrap_err();
+    assert!(err.message().starts_with("period:"), "{}", err.message());
+    let r = reqwest::Client::new()
+        .put(t.url("/v1/sessions/robot-a/correction"))
+        .json(&serde_json::json!({ "motion": "move arm up", "expire_after_steps": 1_000_000_000_000u64 }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["field"], "expire_after_steps");
+    t.server.shutdown().await;
+}

@@ -199,9 +199,7 @@ pub fn parse_observation(bytes: &[u8], keys: &ObservationKeys) -> Result<Observa
                 None => 0,
                 Some(p) => p
                     .as_u64()
-                    .filter(|p| *p <= MAX_PERIOD as u64)
-                    .ok_or_else(|| invalid(format!("period: must be 1..={MAX_PERIOD}")))?
-                    as u32,
+                    .ok_or_else(|| invalid(format!("period: must be 1..={MAX_PERIOD}")))?,
             };
             Some(Mode::parse(&name, period)?)
         }
