@@ -248,6 +248,23 @@ impl<T> GreedyBatch<T> {
         Ok(())
     }
 
+    /// Drops the rows whose tag fails `keep` (their caller has gone).
+    pub fn retain(&mut self, keep: impl Fn(&T) -> bool) -> Result<()> {
+        let live: Vec<usize> = (0..self.rows.len())
+            .filter(|&i| keep(&self.rows[i].tag))
+            .collect();
+        if live.len() == self.rows.len() {
+            return Ok(());
+        }
+        self.batch.retain(&live)?;
+        let mut i = 0;
+        self.rows.retain(|_| {
+            i += 1;
+            live.binary_search(&(i - 1)).is_ok()
+        });
+        Ok(())
+    }
+
     /// One decode step for all live rows; returns the rows that finished.
     pub fn step(
         &mut self,

@@ -306,3 +306,50 @@ fn beam_search_returns_distinct_grammatical_motions_best_first() {
         assert!(r.log_prob <= 0.0);
     }
 }
+
+#[test]
+fn rows_dropped_mid_decode_leave_the_others_unchanged() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    let jobs = jobs(&policy);
+    let reference: Vec<Finished<usize>> = jobs.iter().map(|j| alone(&policy, &pixels, j)).collect();
+    let images = policy.encode_pixels(&pixels).unwrap();
+    let items: Vec<PrefillItem> = jobs
+        .iter()
+        .map(|j| PrefillItem {
+            image: &images[j.frame],
+            prompt: &j.prompt,
+        })
+        .collect();
+    let mut batch = GreedyBatch::new(&policy.model, true);
+    for (i, q) in policy
+        .model
+        .prefill(&items)
+        .unwrap()
+        .into_iter()
+        .enumerate()
+    {
+        batch.join(i, jobs[i].kind, Arc::new(q)).unwrap();
+    }
+    let mut results: Vec<Option<Finished<usize>>> = (0..jobs.len()).map(|_| None).collect();
+    for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+        let i = f.tag;
+        results[i] = Some(f);
+    }
+    // The callers of the odd queries go away after the first token.
+    batch.retain(|&i| i % 2 == 0).unwrap();
+    assert_eq!(batch.len(), jobs.len().div_ceil(2));
+    while !batch.is_empty() {
+        for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+            let i = f.tag;
+            results[i] = Some(f);
+        }
+    }
+    for (i, got) in results.iter().enumerate() {
+        if i % 2 == 0 {
+            assert_close(&reference[i], got.as_ref().unwrap(), &format!("query {i}"));
+        } else {
+            assert!(got.is_none(), "query {i} was dropped");
+        }
+    }
+}

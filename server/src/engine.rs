@@ -2,7 +2,8 @@
 //! [`FrameJob`]s over a bounded queue and await a oneshot reply; the loop
 //!
 //! 1. waits for work (when idle, up to `max_wait` for a batch to form),
-//! 2. drops jobs whose deadline passed, counted, before they cost a round,
+//! 2. drops jobs whose deadline passed or whose caller has gone, counted,
+//!    before they cost a round (and a gone caller's queries between decode steps),
 //! 3. encodes each new frame once (the shared image state of its queries),
 //! 4. prefills all new queries together and joins them to the live decode batch,
 //! 5. runs one decode step for every live query, replying to finished jobs,
@@ -354,6 +355,10 @@ impl Worker {
                         let _ = reply.send(Err(ServeError::DeadlineExceeded));
                         continue;
                     }
+                    if reply.is_closed() {
+                        metrics::counter!(m::DROPPED_CANCELLED).increment(1);
+                        continue;
+                    }
                     let wait = now - enqueued;
                     metrics::histogram!(m::QUEUE_WAIT).record(wait.as_secs_f64());
                     frames.push((job, reply, wait));
@@ -419,6 +424,21 @@ impl Worker {
         let Some(live) = self.live.as_mut() else {
             return;
         };
+        let gone: Vec<u64> = self
+            .active
+            .iter()
+            .filter(|(_, job)| job.reply.is_closed())
+            .map(|(id, _)| *id)
+            .collect();
+        if !gone.is_empty() {
+            for id in &gone {
+                self.active.remove(id);
+            }
+            metrics::counter!(m::DROPPED_CANCELLED).increment(gone.len() as u64);
+            if let Err(e) = live.retain(|tag| !gone.contains(&tag.job)) {
+                tracing::error!("cannot drop cancelled queries: {e}");
+            }
+        }
         if live.is_empty() {
             return;
         }

@@ -17,6 +17,7 @@ pub const OPENPI_CONNECTIONS: &str = "rth_openpi_connections";
 pub const DECODED_TOKENS: &str = "rth_decoded_tokens_total";
 pub const CORRECTIONS: &str = "rth_corrections_total";
 pub const DROPPED_EXPIRED: &str = "rth_dropped_expired_total";
+pub const DROPPED_CANCELLED: &str = "rth_dropped_cancelled_total";
 pub const REJECTED_OVERLOAD: &str = "rth_rejected_overload_total";
 pub const ERRORS: &str = "rth_errors_total";
 pub const BATCH_DECISIONS: &str = "rth_batch_decisions_total";
@@ -53,6 +54,7 @@ fn register_at_zero() {
         CORRECTIONS,
         DECODED_TOKENS,
         DROPPED_EXPIRED,
+        DROPPED_CANCELLED,
         REJECTED_OVERLOAD,
     ] {
         metrics::counter!(name).absolute(0);
@@ -105,6 +107,11 @@ fn describe() {
         DROPPED_EXPIRED,
         Unit::Count,
         "Frame jobs dropped because their deadline passed before a model round"
+    );
+    describe_counter!(
+        DROPPED_CANCELLED,
+        Unit::Count,
+        "Frame jobs dropped because their caller had gone, before or during decoding"
     );
     describe_counter!(
         REJECTED_OVERLOAD,
