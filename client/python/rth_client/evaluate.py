@@ -9,6 +9,11 @@ The policy ends an episode by emitting terminate (honoured) or runs out of
 success rate with a 95 % Wilson interval, mean steps of the successful
 episodes, and the p50/p99 step latency seen by the client.
 
+Besides success, each episode records its *reach*: the closest the fingertips
+came to the task's object (the cube to pick, push or carry, the cylinder to
+knock), in cm. A policy that fails with a small reach got there and fumbled;
+one with a large reach never found the object. The table reports the median.
+
 `--operator scripted` adds a simulated operator (`rth_client.operator`) that
 watches each session and corrects it in language through the correction API
 when the policy's motion disagrees with the scripted expert's: the paper's
@@ -46,7 +51,26 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def summarize(task: str, reports, corrections=None) -> dict:
+# The object each kind of task is about, and where the fingertips are.
+TARGETS = {"pick": "red_cube", "place": "red_cube", "push_left": "red_cube", "near": "green_cube", "knock": "blue_cylinder"}
+FINGERTIPS_BELOW_HAND = 0.04
+
+
+class ReachTracker:
+    """The closest the fingertips come to the env's task object, in metres, over
+    the states it is shown (call it after every step)."""
+
+    def __init__(self, env: TabletopEnv):
+        self.env = env
+        self.closest = math.inf
+
+    def __call__(self, *_):
+        tips = self.env.gripper_pos() - [0.0, 0.0, FINGERTIPS_BELOW_HAND]
+        target = self.env.object_pos(TARGETS[TASKS[self.env.task]])
+        self.closest = min(self.closest, float(np.linalg.norm(tips - target)))
+
+
+def summarize(task: str, reports, corrections=None, reach_cm=None) -> dict:
     wins = [r for r in reports if r.success]
     lo, hi = wilson_interval(len(wins), len(reports))
     ms = [m for r in reports for m in r.client_ms]
@@ -62,6 +86,7 @@ def summarize(task: str, reports, corrections=None) -> dict:
         "latency_p99_ms": float(np.percentile(ms, 99)) if ms else None,
         "steps": len(ms),
         "interventions_per_episode": float(np.mean(corrections)) if corrections else None,
+        "reach_cm_median": float(np.median(reach_cm)) if reach_cm else None,
     }
 
 
@@ -69,14 +94,15 @@ def markdown(label: str, rows: list[dict]) -> str:
     corrected = any(r["interventions_per_episode"] is not None for r in rows)
     extra = " interventions per episode |" if corrected else ""
     lines = [
-        f"| {label}: task | success | 95 % Wilson | mean steps to success | terminated | p50 ms | p99 ms |{extra}",
-        "|---|---:|---|---:|---:|---:|---:|" + ("---:|" if corrected else ""),
+        f"| {label}: task | success | 95 % Wilson | mean steps to success | terminated | reach cm (median) | p50 ms | p99 ms |{extra}",
+        "|---|---:|---|---:|---:|---:|---:|---:|" + ("---:|" if corrected else ""),
     ]
     for r in rows:
         steps = f"{r['mean_steps_to_success']:.1f}" if r["mean_steps_to_success"] is not None else "–"
+        reach = f"{r['reach_cm_median']:.1f}" if r.get("reach_cm_median") is not None else "–"
         line = (
             f"| {r['task']} | {r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f} %) |"
-            f" {100 * r['wilson95'][0]:.0f}–{100 * r['wilson95'][1]:.0f} % | {steps} | {r['terminated']} |"
+            f" {100 * r['wilson95'][0]:.0f}–{100 * r['wilson95'][1]:.0f} % | {steps} | {r['terminated']} | {reach} |"
             f" {r['latency_p50_ms']:.1f} | {r['latency_p99_ms']:.1f} |"
         )
         if corrected:
@@ -85,7 +111,7 @@ def markdown(label: str, rows: list[dict]) -> str:
     total = sum(r["successes"] for r in rows)
     n = sum(r["episodes"] for r in rows)
     mean = float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0
-    lines.append(f"| **mean over tasks** | {total}/{n} ({100 * mean:.0f} %) | | | | | |" + (" |" if corrected else ""))
+    lines.append(f"| **mean over tasks** | {total}/{n} ({100 * mean:.0f} %) | | | | | | |" + (" |" if corrected else ""))
     return "\n".join(lines)
 
 
@@ -117,11 +143,17 @@ def main(argv=None) -> int:
     rows, episodes = [], []
     started = time.perf_counter()
     for task in args.tasks or list(TASKS):
-        reports, corrections = [], []
+        reports, corrections, reaches = [], [], []
         for k in range(args.episodes):
             session = f"rth-eval-{args.mode}-{args.operator}-{os.getpid()}"
             operator = ScriptedOperator(client, session, args.patience, args.expire_steps) if args.operator == "scripted" else None
-            on_step = (lambda frame, result, op=operator: op.review(env, result.step_index)) if operator else None
+            reach = ReachTracker(env)
+
+            def on_step(frame, result, op=operator, reach=reach):
+                reach()
+                if op is not None:
+                    op.review(env, result.step_index)
+
             try:
                 r = run_episode(
                     client, env, task, args.seed + k, session, f"eval-{TASKS[task]}-{args.seed + k}-{time.time_ns()}",
@@ -131,13 +163,16 @@ def main(argv=None) -> int:
                 if operator:
                     operator.close()
                     client.clear_correction(session)
+            reach()  # the state the last action left
             reports.append(r)
+            reaches.append(100 * reach.closest)
             episode = asdict(r)
+            episode["reach_cm"] = 100 * reach.closest
             if operator:
                 corrections.append(operator.interventions)
                 episode.update(interventions=operator.interventions, corrections=operator.corrections, corrected_steps=operator.corrected_steps)
             episodes.append(episode)
-        row = summarize(task, reports, corrections if args.operator == "scripted" else None)
+        row = summarize(task, reports, corrections if args.operator == "scripted" else None, reaches)
         rows.append(row)
         print(f"{task!r}: {row['successes']}/{row['episodes']} succeeded ({time.perf_counter() - started:.0f} s so far)", flush=True)
     env.close()

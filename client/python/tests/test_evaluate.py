@@ -34,7 +34,29 @@ def test_rth_eval_writes_a_report(server, tmp_path, capsys):
     assert all(e["steps"] <= 4 for e in report["episodes"])
     assert row["latency_p50_ms"] <= row["latency_p99_ms"]
     assert report["trained"] is True
+    reaches = sorted(e["reach_cm"] for e in report["episodes"])
+    assert 0 < reaches[0] and reaches[-1] < 60
+    assert row["reach_cm_median"] == pytest.approx((reaches[0] + reaches[1]) / 2)
     assert "| pick the red cube |" in capsys.readouterr().out
+
+
+def test_reach_is_the_closest_the_fingertips_come_to_the_task_object():
+    from rth_client.evaluate import ReachTracker
+    from rth_client.experts import expert_action_now
+
+    env = TabletopEnv()
+    env.reset("pick the red cube", 0)
+    reach = ReachTracker(env)
+    reach()
+    start = reach.closest
+    for _ in range(40):  # the expert goes down onto the cube
+        a = expert_action_now(env)
+        if a[7] > 0:
+            break
+        env.step(a)
+        reach()
+    env.close()
+    assert start > 0.15 and reach.closest < 0.02
 
 
 def test_the_scripted_operator_corrects_through_the_real_api(server):
