@@ -203,6 +203,24 @@ impl SessionStore {
         Ok(session)
     }
 
+    /// Drops the session if nothing ever happened in it and nobody holds or
+    /// watches it: what a failed first step leaves.
+    pub fn remove_if_unused(&self, id: &str) {
+        let mut sessions = self.sessions.lock().expect("not poisoned");
+        let unused = sessions.get(id).is_some_and(|s| {
+            let state = s.state.lock().expect("not poisoned");
+            Arc::strong_count(s) == 1
+                && s.watchers() == 0
+                && state.step_index == 0
+                && state.next_motion.is_none()
+                && state.correction.is_none()
+        });
+        if unused {
+            sessions.remove(id);
+            metrics::gauge!(crate::metrics::ACTIVE_SESSIONS).set(sessions.len() as f64);
+        }
+    }
+
     pub fn get(&self, id: &str) -> Option<Arc<Session>> {
         self.sessions.lock().expect("not poisoned").get(id).cloned()
     }
@@ -257,6 +275,31 @@ mod tests {
         assert_eq!(err.code_name(), "resource_exhausted");
         assert!(err.to_string().contains("--max-sessions"), "{err}");
         assert!(store.get_or_create("a").is_ok());
+    }
+
+    #[test]
+    fn only_untouched_unheld_sessions_are_removed_as_unused() {
+        let store = SessionStore::new(Duration::from_secs(10), 100);
+        store.get_or_create("fresh").unwrap();
+        store.remove_if_unused("fresh");
+        assert!(store.get("fresh").is_none());
+        let held = store.get_or_create("held").unwrap();
+        store.remove_if_unused("held");
+        assert!(store.get("held").is_some());
+        drop(held);
+        store
+            .get_or_create("stepped")
+            .unwrap()
+            .state
+            .lock()
+            .unwrap()
+            .step_index = 1;
+        store.remove_if_unused("stepped");
+        assert!(store.get("stepped").is_some());
+        let watch = store.get_or_create("watched").unwrap().watch();
+        store.remove_if_unused("watched");
+        assert!(store.get("watched").is_some());
+        drop(watch);
     }
 
     #[test]

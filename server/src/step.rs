@@ -141,7 +141,21 @@ impl Rounds<'_> {
     }
 }
 
+/// Runs one step; a step that fails leaves no session behind that it made.
 pub async fn run_step(
+    app: &Arc<AppState>,
+    step: ValidStep,
+    deadline: Duration,
+) -> Result<StepOutcome, ServeError> {
+    let session_id = step.session_id.clone();
+    let outcome = step_in_session(app, step, deadline).await;
+    if outcome.is_err() {
+        app.sessions.remove_if_unused(&session_id);
+    }
+    outcome
+}
+
+async fn step_in_session(
     app: &Arc<AppState>,
     step: ValidStep,
     deadline: Duration,

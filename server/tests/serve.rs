@@ -815,3 +815,35 @@ async fn wire_integers_out_of_range_are_refused_by_name_not_truncated() {
     assert_eq!(body["error"]["field"], "expire_after_steps");
     t.server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_first_step_leaves_no_session_behind() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    // The resumed correction is checked inside the step, after the session is looked up.
+    let mut req = step_req("robot-x", pb::QueryingMode::Async);
+    req.resume = Some(pb::AsyncState {
+        step_index: 3,
+        next_motion: "move arm up".into(),
+        episode_id: "ep-1".into(),
+        correction: Some(pb::CorrectionState {
+            active: true,
+            motion: "juggle the cubes".into(),
+            ..Default::default()
+        }),
+    });
+    let err = c.step(req).await.unwrap_err();
+    assert!(
+        err.message().starts_with("resume.correction.motion:"),
+        "{}",
+        err.message()
+    );
+    let err = c
+        .get_session(pb::GetSessionRequest {
+            session_id: "robot-x".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    t.server.shutdown().await;
+}
