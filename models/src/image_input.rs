@@ -11,8 +11,9 @@ use crate::error::{ModelError, Result};
 /// Largest accepted side of an input frame, in pixels.
 pub const MAX_FRAME_SIDE: u32 = 4096;
 /// Most pixels an input frame may have (2560×1440 fits, 4K does not). Decoding
-/// costs by the pixel, however small the file: a 49 kB PNG of 4096×4096 took
-/// 230 ms, so frames are measured from their header before any decoding.
+/// costs by the pixel, however small the file (issue #9's fault probe measured
+/// ~230 ms for a 49 kB PNG of 4096×4096), so frames are measured from their
+/// header before any decoding.
 pub const MAX_FRAME_PIXELS: u64 = 1 << 22;
 
 fn check_pixels(width: u32, height: u32) -> Result<()> {

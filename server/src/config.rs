@@ -130,15 +130,14 @@ impl ServerConfig {
         );
         let prompt = self.openpi_prompt_key.trim().to_string();
         anyhow::ensure!(!prompt.is_empty(), "--openpi-prompt-key: must not be empty");
-        let mode = match self.openpi_mode.as_str() {
-            "async" => crate::validation::Mode::Async,
-            "sync" => crate::validation::Mode::Sync,
-            "flat" => crate::validation::Mode::Flat,
-            other => anyhow::bail!(
-                "--openpi-mode: {other:?} is not async, sync or flat (fixed_frequency needs a \
-                 period: send mode and period in the observation)"
-            ),
-        };
+        // No period flag: fixed_frequency is refused here, and an observation
+        // can still ask for it with its own mode and period.
+        let mode = crate::validation::Mode::parse(&self.openpi_mode, 0).map_err(|e| {
+            anyhow::anyhow!(
+                "--openpi-mode: {e} (use async, sync or flat; an observation may send \
+                     mode fixed_frequency with its period)"
+            )
+        })?;
         Ok(crate::openpi::OpenpiConfig {
             keys: crate::openpi::codec::ObservationKeys { image, prompt },
             mode,

@@ -246,6 +246,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             }
         }
     });
+    tasks.extend([grpc_task, health_task, sweep_task]);
     tracing::info!(%grpc_addr, %http_addr, ?openpi_addr, "serving");
     Ok(RunningServer {
         grpc_addr,
@@ -254,10 +255,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
         app,
         serving,
         shutdown,
-        tasks: {
-            tasks.extend([grpc_task, health_task, sweep_task]);
-            tasks
-        },
+        tasks,
     })
 }
 

@@ -1,5 +1,7 @@
 """The tabletop as the Gymnasium environment rth/Tabletop-v0."""
 
+import warnings
+
 import gymnasium
 import numpy as np
 import pytest
@@ -18,8 +20,8 @@ def env():
 
 
 def test_gymnasiums_env_checker_passes(env):
-    with __import__("warnings").catch_warnings():
-        __import__("warnings").simplefilter("error")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         check_env(env.unwrapped)
 
 

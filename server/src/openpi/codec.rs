@@ -4,14 +4,13 @@
 //! bytes and the observation's own keys as strings, so both are read here.
 
 use rmpv::{Value, ValueRef};
+use rth_models::image_input::MAX_FRAME_SIDE;
 
 use crate::error::ServeError;
 use crate::validation::{FrameInput, Mode, MAX_PERIOD};
 
 /// Deeper nesting than any observation needs is refused before it can cost stack.
 const MAX_DEPTH: usize = 16;
-/// Largest image side accepted, as in the other APIs' raw frames.
-const MAX_SIDE: usize = 4096;
 
 /// Which observation keys hold the frame and the instruction. A key may name a
 /// nested entry with `/` (`images/cam_high`); a flat key with a `/` in it
@@ -117,9 +116,11 @@ fn frame(field: &str, value: &ValueRef<'_>) -> Result<FrameInput, String> {
             ))
         }
     };
-    if height == 0 || width == 0 || height > MAX_SIDE || width > MAX_SIDE {
+    // Checked here too, before the sides are narrowed to u32.
+    let max = MAX_FRAME_SIDE as usize;
+    if height == 0 || width == 0 || height > max || width > max {
         return Err(format!(
-            "{field}: {width}x{height} is outside 1..={MAX_SIDE} pixels a side"
+            "{field}: {width}x{height} is outside 1..={max} pixels a side"
         ));
     }
     if array.data.len() != height * width * 3 {
