@@ -51,6 +51,36 @@ pub struct ServerConfig {
     /// Largest HTTP request body, in bytes.
     #[arg(long, env = "RTH_MAX_BODY_BYTES", default_value_t = 8 << 20)]
     pub max_body_bytes: usize,
+    /// Most open TCP connections over all listeners; the ones beyond get a
+    /// 503 (HTTP) or GOAWAY (gRPC) naming this flag. Keep it below the
+    /// process's open-file limit (`ulimit -n`).
+    #[arg(long, env = "RTH_MAX_CONNECTIONS", default_value_t = 512, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_connections: u64,
+    /// A connection that neither sends nor receives a byte for this long is
+    /// closed, in seconds (HTTP/2 keep-alive pings count, so live gRPC
+    /// channels and watches stay open).
+    #[arg(long, env = "RTH_IDLE_TIMEOUT_SECS", default_value_t = 120, value_parser = clap::value_parser!(u64).range(1..))]
+    pub idle_timeout_secs: u64,
+    /// A connection must send its first whole request (headers, or the
+    /// HTTP/2 preface and a request) within this many seconds of connecting.
+    #[arg(long, env = "RTH_FIRST_REQUEST_TIMEOUT_SECS", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
+    pub first_request_timeout_secs: u64,
+    /// HTTP/1.1 request headers must arrive within this many seconds.
+    #[arg(long, env = "RTH_HEADER_READ_TIMEOUT_SECS", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub header_read_timeout_secs: u64,
+    /// An HTTP request body must arrive whole within this many seconds of
+    /// its headers, or the request gets 408.
+    #[arg(long, env = "RTH_BODY_READ_TIMEOUT_SECS", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
+    pub body_read_timeout_secs: u64,
+    /// HTTP/2 (gRPC and h2c): ping a connection silent for this many seconds.
+    #[arg(long, env = "RTH_HTTP2_KEEPALIVE_SECS", default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    pub http2_keepalive_secs: u64,
+    /// HTTP/2: close the connection when a ping goes unanswered this many seconds.
+    #[arg(long, env = "RTH_HTTP2_KEEPALIVE_TIMEOUT_SECS", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub http2_keepalive_timeout_secs: u64,
+    /// HTTP/2: requests one connection may have in flight at once.
+    #[arg(long, env = "RTH_MAX_CONCURRENT_STREAMS", default_value_t = 128, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_concurrent_streams: u32,
     /// File with one accepted bearer token per line; enables auth.
     #[arg(long, env = "RTH_AUTH_TOKENS_FILE")]
     pub auth_tokens_file: Option<PathBuf>,
@@ -85,6 +115,23 @@ pub struct ServerConfig {
 impl ServerConfig {
     pub fn default_deadline(&self) -> Duration {
         Duration::from_millis(self.default_deadline_ms)
+    }
+
+    pub fn connection_limits(&self) -> crate::connections::ConnectionLimits {
+        crate::connections::ConnectionLimits {
+            max_connections: self.max_connections as usize,
+            idle_timeout: Duration::from_secs(self.idle_timeout_secs),
+            first_request_timeout: Duration::from_secs(self.first_request_timeout_secs),
+        }
+    }
+
+    pub fn protocol_limits(&self) -> crate::http_server::ProtocolLimits {
+        crate::http_server::ProtocolLimits {
+            header_read_timeout: Duration::from_secs(self.header_read_timeout_secs),
+            keepalive_interval: Duration::from_secs(self.http2_keepalive_secs),
+            keepalive_timeout: Duration::from_secs(self.http2_keepalive_timeout_secs),
+            max_concurrent_streams: self.max_concurrent_streams,
+        }
     }
 
     /// The accepted bearer tokens; empty means auth is off.

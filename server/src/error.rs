@@ -28,6 +28,8 @@ pub enum ServeError {
     UnsupportedMediaType(String),
     #[error("request body too large: {0}")]
     PayloadTooLarge(String),
+    #[error("{0}")]
+    RequestTimeout(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -42,6 +44,7 @@ pub const CODE_NAMES: &[&str] = &[
     "unavailable",
     "unsupported_media_type",
     "payload_too_large",
+    "request_timeout",
     "internal",
 ];
 
@@ -74,6 +77,7 @@ impl ServeError {
             ServeError::Unavailable(_) => "unavailable",
             ServeError::UnsupportedMediaType(_) => "unsupported_media_type",
             ServeError::PayloadTooLarge(_) => "payload_too_large",
+            ServeError::RequestTimeout(_) => "request_timeout",
             ServeError::Internal(_) => "internal",
         }
     }
@@ -102,7 +106,9 @@ impl From<ServeError> for tonic::Status {
                 status
             }
             ServeError::TooManySessions(_) => tonic::Status::resource_exhausted(message),
-            ServeError::DeadlineExceeded => tonic::Status::deadline_exceeded(message),
+            ServeError::DeadlineExceeded | ServeError::RequestTimeout(_) => {
+                tonic::Status::deadline_exceeded(message)
+            }
             ServeError::Unavailable(_) => tonic::Status::unavailable(message),
             ServeError::Internal(_) => tonic::Status::internal(message),
         }
@@ -123,6 +129,7 @@ impl IntoResponse for ServeError {
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServeError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ServeError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ServeError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         let field = match &self {
@@ -164,6 +171,7 @@ mod tests {
             ServeError::Unavailable("x".into()),
             ServeError::UnsupportedMediaType("x".into()),
             ServeError::PayloadTooLarge("x".into()),
+            ServeError::RequestTimeout("x".into()),
             ServeError::Internal("x".into()),
         ];
         let names: Vec<&str> = errors.iter().map(ServeError::code_name).collect();

@@ -42,7 +42,12 @@ impl FromRef<HttpState> for OpenpiState {
     }
 }
 
-pub fn router(app: Arc<AppState>, metrics: PrometheusHandle, openpi: Arc<OpenpiConfig>) -> Router {
+pub fn router(
+    app: Arc<AppState>,
+    metrics: PrometheusHandle,
+    openpi: Arc<OpenpiConfig>,
+    body_read_timeout: Duration,
+) -> Router {
     let limit = app.max_body_bytes;
     let auth = app.auth.clone();
     let openpi = OpenpiState {
@@ -73,8 +78,48 @@ pub fn router(app: Arc<AppState>, metrics: PrometheusHandle, openpi: Arc<OpenpiC
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi))
         .merge(api)
+        .layer(middleware::from_fn_with_state(
+            BodyReadLimits {
+                timeout: body_read_timeout,
+                max_bytes: limit,
+            },
+            read_body_in_time,
+        ))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(state)
+}
+
+#[derive(Clone, Copy)]
+struct BodyReadLimits {
+    timeout: Duration,
+    max_bytes: usize,
+}
+
+/// Reads the whole request body, within its time and size limits, before
+/// any handler runs: a trickled or stalled upload gets 408 instead of
+/// holding its connection open.
+async fn read_body_in_time(
+    State(limits): State<BodyReadLimits>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let (parts, body) = request.into_parts();
+    let read = axum::body::to_bytes(body, limits.max_bytes);
+    match tokio::time::timeout(limits.timeout, read).await {
+        Ok(Ok(bytes)) => next.run(Request::from_parts(parts, bytes.into())).await,
+        Ok(Err(e)) if e.to_string().contains("length limit") => ServeError::PayloadTooLarge(
+            format!("over {} bytes (--max-body-bytes)", limits.max_bytes),
+        )
+        .into_response(),
+        Ok(Err(e)) => {
+            ServeError::invalid("body", format!("reading the request body: {e}")).into_response()
+        }
+        Err(_) => ServeError::RequestTimeout(format!(
+            "the request body did not arrive within {} s (--body-read-timeout-secs)",
+            limits.timeout.as_secs()
+        ))
+        .into_response(),
+    }
 }
 
 /// The openpi protocol alone at `/`, where openpi clients connect by default.

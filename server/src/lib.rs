@@ -11,11 +11,13 @@
 pub mod app;
 pub mod auth;
 pub mod config;
+pub mod connections;
 pub mod embedded;
 pub mod engine;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod http_server;
 pub mod metrics;
 pub mod openpi;
 pub mod recorder;
@@ -36,6 +38,7 @@ use tokio::sync::watch;
 use crate::app::AppState;
 use crate::auth::Auth;
 use crate::config::ServerConfig;
+use crate::connections::{Acceptor, Connection, Gate, GrpcConnectInfo, Protocol};
 use crate::engine::{Engine, EngineConfig};
 use crate::recorder::CorrectionRecorder;
 use crate::sessions::SessionStore;
@@ -183,30 +186,37 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             }
         },
     );
-    let mut grpc_stop = stop.clone();
+    let gate = Gate::new(config.connection_limits());
+    let protocol = config.protocol_limits();
+    let grpc_connections = accepted_stream(
+        Acceptor::new(grpc_listener, gate.clone(), Protocol::Grpc, "grpc"),
+        stop.clone(),
+    );
+    let grpc_stop = stop.clone();
     let grpc_task = tokio::spawn(async move {
         let served = tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(protocol.keepalive_interval))
+            .http2_keepalive_timeout(Some(protocol.keepalive_timeout))
+            .max_concurrent_streams(protocol.max_concurrent_streams)
+            .layer(tonic::service::InterceptorLayer::new(mark_first_request))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(policy_service)
-            .serve_with_incoming_shutdown(
-                // Small control-loop messages must not wait for Nagle's algorithm.
-                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
-                async move {
-                    let _ = grpc_stop.wait_for(|s| *s).await;
-                },
-            )
+            .serve_with_incoming_shutdown(grpc_connections, http_server::stopped(grpc_stop))
             .await;
         if let Err(e) = served {
             tracing::error!("gRPC server failed: {e}");
         }
     });
-    let router = http::router(app.clone(), metrics, openpi.clone());
-    let mut tasks = vec![serve_http(http_listener, router, stop.clone(), "HTTP")];
+    let body_timeout = Duration::from_secs(config.body_read_timeout_secs);
+    let router = http::router(app.clone(), metrics, openpi.clone(), body_timeout);
+    let http = Acceptor::new(http_listener, gate.clone(), Protocol::Http, "http");
+    let mut tasks = vec![http_server::serve(http, router, protocol, stop.clone())];
     if let Some(listener) = openpi_listener {
         let router = http::openpi_root_router(app.clone(), openpi);
-        tasks.push(serve_http(listener, router, stop.clone(), "openpi"));
+        let openpi = Acceptor::new(listener, gate, Protocol::Http, "openpi");
+        tasks.push(http_server::serve(openpi, router, protocol, stop.clone()));
     }
     // Health turns SERVING once the model has warmed up.
     health
@@ -259,25 +269,30 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     })
 }
 
-/// Serves `router` on `listener` until the server stops.
-fn serve_http(
-    listener: TcpListener,
-    router: axum::Router,
-    mut stop: watch::Receiver<bool>,
-    name: &'static str,
-) -> tokio::task::JoinHandle<()> {
+/// The connections `acceptor` admits, as the stream tonic serves, until stop.
+fn accepted_stream(
+    mut acceptor: Acceptor,
+    stop: watch::Receiver<bool>,
+) -> tokio_stream::wrappers::ReceiverStream<std::io::Result<Connection>> {
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
     tokio::spawn(async move {
-        use axum::serve::ListenerExt;
-        let listener = listener.tap_io(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        let served = axum::serve(listener, router)
-            .with_graceful_shutdown(async move {
-                let _ = stop.wait_for(|s| *s).await;
-            })
-            .await;
-        if let Err(e) = served {
-            tracing::error!("{name} server failed: {e}");
+        loop {
+            let (connection, _) = tokio::select! {
+                admitted = acceptor.accept() => admitted,
+                _ = http_server::stopped(stop.clone()) => break,
+            };
+            if tx.send(Ok(connection)).await.is_err() {
+                break;
+            }
         }
-    })
+    });
+    tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+/// Tells a gRPC connection's watchdog that a whole request has arrived.
+fn mark_first_request(request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    if let Some(info) = request.extensions().get::<GrpcConnectInfo>() {
+        info.first_request.seen();
+    }
+    Ok(request)
 }

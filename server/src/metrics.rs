@@ -22,6 +22,10 @@ pub const REJECTED_OVERLOAD: &str = "rth_rejected_overload_total";
 pub const ERRORS: &str = "rth_errors_total";
 pub const BATCH_DECISIONS: &str = "rth_batch_decisions_total";
 pub const MODEL_ROUNDS: &str = "rth_model_rounds_total";
+pub const OPEN_CONNECTIONS: &str = "rth_open_connections";
+pub const CONNECTIONS_REFUSED: &str = "rth_connections_refused_total";
+pub const CONNECTIONS_CLOSED: &str = "rth_connections_closed_total";
+pub const ACCEPT_ERRORS: &str = "rth_accept_errors_total";
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0,
@@ -68,6 +72,9 @@ fn register_at_zero() {
     }
     for mode in crate::validation::MODE_NAMES {
         metrics::counter!(MODEL_ROUNDS, "mode" => *mode).absolute(0);
+    }
+    for reason in ["idle", "no_request"] {
+        metrics::counter!(CONNECTIONS_CLOSED, "reason" => reason).absolute(0);
     }
 }
 
@@ -128,5 +135,25 @@ fn describe() {
         MODEL_ROUNDS,
         Unit::Count,
         "Model rounds run for steps, by mode"
+    );
+    describe_gauge!(
+        OPEN_CONNECTIONS,
+        Unit::Count,
+        "Open TCP connections, by listener (grpc, http, openpi)"
+    );
+    describe_counter!(
+        CONNECTIONS_REFUSED,
+        Unit::Count,
+        "Connections refused at --max-connections, by listener"
+    );
+    describe_counter!(
+        CONNECTIONS_CLOSED,
+        Unit::Count,
+        "Connections closed by the server's watchdog, by reason (idle, no_request)"
+    );
+    describe_counter!(
+        ACCEPT_ERRORS,
+        Unit::Count,
+        "Failed accepts (such as running out of file descriptors), by listener; each backs off"
     );
 }

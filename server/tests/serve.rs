@@ -6,38 +6,10 @@ use std::time::Duration;
 
 use base64::Engine as _;
 use rth_proto::v1 as pb;
-use rth_proto::v1::policy_client::PolicyClient;
-use rth_server::config::ServerConfig;
-use rth_server::RunningServer;
-use tonic::transport::Channel;
 use tonic::Code;
 
-struct TestServer {
-    server: RunningServer,
-    dir: tempfile::TempDir,
-}
-
-impl TestServer {
-    async fn start(configure: impl FnOnce(&mut ServerConfig)) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let mut cfg = ServerConfig::for_tests(dir.path().join("corrections.rthc"));
-        cfg.max_wait_ms = 5;
-        configure(&mut cfg);
-        let server = rth_server::start(cfg).await.unwrap();
-        server.wait_ready(Duration::from_secs(60)).await.unwrap();
-        Self { server, dir }
-    }
-
-    async fn grpc(&self) -> PolicyClient<Channel> {
-        PolicyClient::connect(format!("http://{}", self.server.grpc_addr))
-            .await
-            .unwrap()
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{}", self.server.http_addr, path)
-    }
-}
+mod common;
+use common::TestServer;
 
 fn png(w: u32, h: u32, shade: u8) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 ^ shade, y as u8, shade]));
@@ -730,7 +702,7 @@ async fn bearer_tokens_guard_both_apis_but_not_health() {
         http.get(t.url("/metrics")).send().await.unwrap().status(),
         200
     );
-    let channel = Channel::from_shared(format!("http://{}", t.server.grpc_addr))
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", t.server.grpc_addr))
         .unwrap()
         .connect()
         .await

@@ -1,0 +1,37 @@
+//! The real server on 127.0.0.1 with ephemeral ports, for integration tests.
+
+use std::time::Duration;
+
+use rth_proto::v1::policy_client::PolicyClient;
+use rth_server::config::ServerConfig;
+use rth_server::RunningServer;
+use tonic::transport::Channel;
+
+pub struct TestServer {
+    pub server: RunningServer,
+    /// Holds the corrections file; removed when the server is dropped.
+    #[allow(dead_code)]
+    pub dir: tempfile::TempDir,
+}
+
+impl TestServer {
+    pub async fn start(configure: impl FnOnce(&mut ServerConfig)) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = ServerConfig::for_tests(dir.path().join("corrections.rthc"));
+        cfg.max_wait_ms = 5;
+        configure(&mut cfg);
+        let server = rth_server::start(cfg).await.unwrap();
+        server.wait_ready(Duration::from_secs(60)).await.unwrap();
+        Self { server, dir }
+    }
+
+    pub async fn grpc(&self) -> PolicyClient<Channel> {
+        PolicyClient::connect(format!("http://{}", self.server.grpc_addr))
+            .await
+            .unwrap()
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.server.http_addr, path)
+    }
+}

@@ -1,0 +1,216 @@
+//! The `rth-server` binary as a process on 127.0.0.1: out of file
+//! descriptors it backs off instead of spinning and recovers; on SIGTERM it
+//! finishes the step in flight, keeps the recording, and exits 0.
+
+use std::io::Cursor;
+use std::net::{SocketAddr, TcpListener};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use rth_proto::v1 as pb;
+use rth_proto::v1::policy_client::PolicyClient;
+
+/// Two free loopback ports (bound, then released for the server to take).
+fn free_addrs() -> (SocketAddr, SocketAddr) {
+    let a = TcpListener::bind("127.0.0.1:0").unwrap();
+    let b = TcpListener::bind("127.0.0.1:0").unwrap();
+    (a.local_addr().unwrap(), b.local_addr().unwrap())
+}
+
+struct ServerProcess {
+    child: Child,
+    grpc: SocketAddr,
+    http: SocketAddr,
+    _dir: tempfile::TempDir,
+    corrections: std::path::PathBuf,
+}
+
+impl ServerProcess {
+    /// Starts the binary under `ulimit -n <nofile>` and waits for `/readyz`.
+    async fn start(nofile: u32, extra: &[&str]) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let corrections = dir.path().join("corrections.rthc");
+        let (grpc, http) = free_addrs();
+        let child = Command::new("sh")
+            .arg("-c")
+            .arg(format!("ulimit -n {nofile} && exec \"$0\" \"$@\""))
+            .arg(env!("CARGO_BIN_EXE_rth-server"))
+            .args(["--grpc-addr", &grpc.to_string()])
+            .args(["--http-addr", &http.to_string()])
+            .arg("--corrections")
+            .arg(&corrections)
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let server = Self {
+            child,
+            grpc,
+            http,
+            _dir: dir,
+            corrections,
+        };
+        let until = Instant::now() + Duration::from_secs(90);
+        while get(&server.url("/readyz")).await != Some(200) {
+            assert!(Instant::now() < until, "the server did not become ready");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        server
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.http, path)
+    }
+
+    /// CPU seconds (user + system) the process has used.
+    fn cpu_seconds(&self) -> f64 {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        // Fields after the parenthesized command name; utime and stime are the 14th and 15th.
+        let fields: Vec<&str> = stat
+            .rsplit_once(')')
+            .unwrap()
+            .1
+            .split_whitespace()
+            .collect();
+        let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
+        let hz = Command::new("getconf").arg("CLK_TCK").output().unwrap();
+        ticks
+            / String::from_utf8_lossy(&hz.stdout)
+                .trim()
+                .parse::<f64>()
+                .unwrap()
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+async fn get(url: &str) -> Option<u16> {
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .timeout(Duration::from_secs(5))
+        .build()
+        .unwrap();
+    client
+        .get(url)
+        .send()
+        .await
+        .ok()
+        .map(|r| r.status().as_u16())
+}
+
+fn png() -> Vec<u8> {
+    let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8, y as u8, 9]));
+    let mut out = Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+fn step(session: &str) -> pb::StepRequest {
+    pb::StepRequest {
+        session_id: session.into(),
+        episode_id: "ep-1".into(),
+        task: "pick the red cube".into(),
+        frame: Some(pb::Frame {
+            image: Some(pb::frame::Image::Encoded(png())),
+        }),
+        mode: pb::QueryingMode::Async as i32,
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn out_of_file_descriptors_it_backs_off_and_recovers() {
+    // The cap is above the descriptor limit, so accept itself fails (EMFILE).
+    let server = ServerProcess::start(96, &["--max-connections", "1000"]).await;
+    let mut idle = Vec::new();
+    for _ in 0..120 {
+        idle.push(tokio::net::TcpStream::connect(server.http).await.unwrap());
+    }
+    // A gRPC client waits in the listen backlog, which the accept loop cannot take.
+    let waiting = tokio::net::TcpStream::connect(server.grpc).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (cpu0, wall0) = (server.cpu_seconds(), Instant::now());
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let share = (server.cpu_seconds() - cpu0) / wall0.elapsed().as_secs_f64();
+    assert!(
+        share < 0.5,
+        "the server used {:.0} % of a core while out of descriptors",
+        share * 100.0
+    );
+    drop(idle);
+    drop(waiting);
+    let until = Instant::now() + Duration::from_secs(30);
+    let mut client = loop {
+        if let Ok(c) = PolicyClient::connect(format!("http://{}", server.grpc)).await {
+            break c;
+        }
+        assert!(Instant::now() < until, "gRPC did not come back");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    client.get_model(pb::GetModelRequest {}).await.unwrap();
+    assert_eq!(get(&server.url("/healthz")).await, Some(200));
+    let metrics = reqwest::get(server.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let accept_errors: f64 = metrics
+        .lines()
+        .filter(|l| l.starts_with("rth_accept_errors_total"))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum();
+    assert!(
+        accept_errors > 0.0,
+        "accept errors were counted:\n{metrics}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
+    // A long batching wait keeps the step in flight when the signal comes.
+    let mut server = ServerProcess::start(1024, &["--max-wait-ms", "1500"]).await;
+    let mut client = PolicyClient::connect(format!("http://{}", server.grpc))
+        .await
+        .unwrap();
+    client
+        .set_correction(pb::SetCorrectionRequest {
+            session_id: "robot".into(),
+            motion: "move arm up".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let in_flight = tokio::spawn(async move { client.step(step("robot")).await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let killed = Command::new("kill")
+        .args(["-TERM", &server.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let response = in_flight
+        .await
+        .unwrap()
+        .expect("the step in flight is answered");
+    assert!(response.into_inner().correction_active);
+    let until = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = server.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            Instant::now() < until,
+            "the server did not exit after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(status.success(), "exit status {status}");
+    let records = rth_models::corrections::read_corrections(&server.corrections).unwrap();
+    assert_eq!(records.records.len(), 1);
+}
