@@ -131,5 +131,7 @@ def test_the_alert_rules_evaluate(prometheus_on_rth):
         time.sleep(0.5)
         rules = [r for g in query(prometheus_on_rth, "/api/v1/rules")["groups"] for r in g["rules"]]
     assert all(r["health"] == "ok" for r in rules), rules
-    firing = [r["name"] for r in rules if r["state"] != "inactive"]
-    assert firing == [], f"a healthy replica raises no alert: {firing}"
+    # Step latency depends on how busy this machine is: that rule may be pending
+    # (its `for: 5m` has not passed) but must not fire.
+    raised = [r["name"] for r in rules if r["state"] == "firing" or (r["state"] == "pending" and r["name"] != "RthStepLatencyHigh")]
+    assert raised == [], f"a healthy replica raises no alert: {raised}"

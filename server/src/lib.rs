@@ -16,6 +16,7 @@ pub mod embedded;
 pub mod engine;
 pub mod error;
 pub mod grpc;
+pub mod grpc_errors;
 pub mod http;
 pub mod http_server;
 pub mod metrics;
@@ -199,6 +200,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             .http2_keepalive_timeout(Some(protocol.keepalive_timeout))
             .max_concurrent_streams(protocol.max_concurrent_streams)
             .layer(tonic::service::InterceptorLayer::new(mark_first_request))
+            .layer(grpc_errors::GrpcErrorLayer)
             .add_service(health_service)
             .add_service(reflection)
             .add_service(reflection_alpha)

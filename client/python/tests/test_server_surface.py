@@ -62,3 +62,39 @@ def test_grpcurl_always_shows_whether_the_model_is_trained(tmp_path, checkpoint,
     with running_server(tmp_path, args) as client:
         model = grpcurl_model(client.target)
     assert model["trained"] is trained, model
+
+
+def error_count(http_url: str, code: str) -> float:
+    for line in get(f"{http_url}/metrics").splitlines():
+        if line.startswith(f'rth_errors_total{{code="{code}"}}'):
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def test_grpc_protocol_errors_name_the_problem_and_are_counted(tmp_path):
+    """Bytes that are not a StepRequest, over grpcio's raw byte calls."""
+    import grpc
+
+    with running_server(tmp_path, extra_args=("--max-body-bytes", "4096")) as client:
+        step = client.channel.unary_unary("/rth.v1.Policy/Step")
+        stream = client.channel.stream_stream("/rth.v1.Policy/StreamSteps")
+        before = error_count(client.http_url, "invalid_argument")
+        non_utf8_task = b"\x1a\x02\xff\xfe"  # field 3 (task), 2 bytes that are not UTF-8
+        for request in [b"\xff\xff\xff\xff", b"\x0a\x10abc", non_utf8_task]:
+            with pytest.raises(grpc.RpcError) as unary:
+                step(request, timeout=20)
+            assert unary.value.code() == grpc.StatusCode.INVALID_ARGUMENT, unary.value.details()
+            assert "not a valid protobuf message" in unary.value.details()
+            with pytest.raises(grpc.RpcError) as streamed:
+                list(stream(iter([request]), timeout=20))
+            assert streamed.value.code() == grpc.StatusCode.INVALID_ARGUMENT, streamed.value.details()
+        with pytest.raises(grpc.RpcError) as e:
+            step(non_utf8_task, timeout=20)
+        assert "StepRequest.task" in e.value.details(), e.value.details()
+        with pytest.raises(grpc.RpcError) as big:
+            step(b"\x1a\x90\x4e" + b"a" * 10000, timeout=20)
+        assert big.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, big.value.details()
+        assert "--max-body-bytes" in big.value.details()
+        assert error_count(client.http_url, "invalid_argument") - before == 7
+        assert error_count(client.http_url, "resource_exhausted") >= 1
+        client.model_info()
