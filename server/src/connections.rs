@@ -241,6 +241,15 @@ impl Watchdog {
         self.last_activity = Instant::now();
     }
 
+    fn touch_if_written(&mut self, written: Poll<io::Result<usize>>) -> Poll<io::Result<usize>> {
+        if let Poll::Ready(Ok(n)) = written {
+            if n > 0 {
+                self.touch();
+            }
+        }
+        written
+    }
+
     fn deadline(&mut self) -> (Instant, &'static str) {
         let idle = (self.last_activity + self.idle_timeout, "idle");
         match self.first_request_by {
@@ -323,12 +332,7 @@ impl AsyncWrite for Connection {
     ) -> Poll<io::Result<usize>> {
         let this = self.get_mut();
         let written = Pin::new(&mut this.tcp).poll_write(cx, buf);
-        if let Poll::Ready(Ok(n)) = written {
-            if n > 0 {
-                this.watchdog.touch();
-            }
-        }
-        written
+        this.watchdog.touch_if_written(written)
     }
 
     fn poll_write_vectored(
@@ -338,12 +342,7 @@ impl AsyncWrite for Connection {
     ) -> Poll<io::Result<usize>> {
         let this = self.get_mut();
         let written = Pin::new(&mut this.tcp).poll_write_vectored(cx, bufs);
-        if let Poll::Ready(Ok(n)) = written {
-            if n > 0 {
-                this.watchdog.touch();
-            }
-        }
-        written
+        this.watchdog.touch_if_written(written)
     }
 
     fn is_write_vectored(&self) -> bool {
