@@ -24,7 +24,10 @@ from rth_client.testing import free_port, running_server
 
 DEPLOY = Path(__file__).resolve().parents[1]
 TASK = "pick the red cube"
-SESSIONS = [f"robot-{i}" for i in range(8)]
+# Consistent hashing over replicas on random ports can give one replica far more of
+# the ring than the other: with 8 sessions all once landed on one replica. 32 all
+# land on one with probability 2 · 0.8^32 < 0.1 % even at an 80/20 split.
+SESSIONS = [f"robot-{i}" for i in range(32)]
 CORRECTION = "move arm up"
 
 

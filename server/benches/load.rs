@@ -1,7 +1,7 @@
 //! Load benchmark: `cargo bench -p rth-server`.
 //!
 //! Starts the server in this process on 127.0.0.1 (embedded checkpoint,
-//! 1 model thread) and drives it over real gRPC with N concurrent synthetic
+//! named in the table's title with whether it is trained; 1 model thread) and drives it over real gRPC with N concurrent synthetic
 //! sessions (N = 1, 4, 16, 64), each stepping a fixed number of times, for
 //! each mode. Prints one table: steps/s, client-side p50/p95/p99 step latency,
 //! mean decode batch size, and async/flat latency at the same N.
@@ -87,6 +87,13 @@ async fn main() {
     let server = rth_server::start(cfg.clone()).await.unwrap();
     server.wait_ready(Duration::from_secs(60)).await.unwrap();
     let addr = format!("http://{}", server.grpc_addr);
+    let model = PolicyClient::connect(addr.clone())
+        .await
+        .unwrap()
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     let modes = [
         ("flat", pb::QueryingMode::Flat),
         ("async", pb::QueryingMode::Async),
@@ -117,8 +124,12 @@ async fn main() {
     server.shutdown().await;
     let _ = std::fs::remove_dir_all(&dir);
     println!(
-        "rth-server over gRPC on 127.0.0.1, embedded checkpoint (untrained), {} model thread(s), max batch {}, max wait {} ms",
-        cfg.threads, cfg.max_batch, cfg.max_wait_ms
+        "rth-server over gRPC on 127.0.0.1, embedded checkpoint {} ({}), {} model thread(s), max batch {}, max wait {} ms",
+        model.name,
+        if model.trained == Some(true) { "trained" } else { "UNTRAINED" },
+        cfg.threads,
+        cfg.max_batch,
+        cfg.max_wait_ms
     );
     println!("| sessions | mode  | steps | steps/s | p50 ms | p95 ms | p99 ms | mean batch | p50 vs flat |");
     println!("|---------:|-------|------:|--------:|-------:|-------:|-------:|-----------:|------------:|");

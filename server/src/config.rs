@@ -31,6 +31,12 @@ pub struct ServerConfig {
     /// RESOURCE_EXHAUSTED / 429.
     #[arg(long, env = "RTH_QUEUE_CAPACITY", default_value_t = 256)]
     pub queue_capacity: usize,
+    /// A step expected to wait longer than this for the model (from the work
+    /// ahead of it and the measured cost per query) is refused at once with
+    /// RESOURCE_EXHAUSTED / 429 and the expected drain time as retry hint, in
+    /// milliseconds; so is one that would miss its own deadline.
+    #[arg(long, env = "RTH_MAX_QUEUE_WAIT_MS", default_value_t = 250, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_queue_wait_ms: u64,
     /// Deadline of a request that sets none, in milliseconds.
     #[arg(long, env = "RTH_DEFAULT_DEADLINE_MS", default_value_t = 2000)]
     pub default_deadline_ms: u64,

@@ -25,6 +25,7 @@ use rth_models::threads::model_thread_pool;
 use rth_models::{Policy, PrefillItem};
 use tokio::sync::oneshot;
 
+use crate::admission::Admission;
 use crate::error::ServeError;
 use crate::metrics as m;
 
@@ -36,6 +37,8 @@ pub struct EngineConfig {
     pub max_wait: Duration,
     /// Frame jobs that may wait in the queue.
     pub queue_capacity: usize,
+    /// A frame job expected to wait longer than this for the model is refused.
+    pub max_queue_wait: Duration,
     pub threads: usize,
 }
 
@@ -94,7 +97,14 @@ pub struct Engine {
     tx: mpsc::SyncSender<Job>,
     depth: Arc<AtomicUsize>,
     ready: Arc<AtomicBool>,
-    retry_after_ms: u64,
+    admission: Arc<Admission>,
+}
+
+fn overloaded(retry_after: Duration) -> ServeError {
+    metrics::counter!(m::REJECTED_OVERLOAD).increment(1);
+    ServeError::Overloaded {
+        retry_after_ms: (retry_after.as_millis() as u64).max(1),
+    }
 }
 
 impl Engine {
@@ -112,10 +122,12 @@ impl Engine {
         let (tx, rx) = mpsc::sync_channel(config.queue_capacity);
         let depth = Arc::new(AtomicUsize::new(0));
         let ready = Arc::new(AtomicBool::new(false));
+        let admission = Arc::new(Admission::new(config.max_queue_wait));
         let mut worker = Worker {
             policy,
             rx,
             depth: depth.clone(),
+            admission: admission.clone(),
             config: config.clone(),
             live: None,
             active: HashMap::new(),
@@ -139,7 +151,7 @@ impl Engine {
             tx,
             depth,
             ready,
-            retry_after_ms: (config.max_wait.as_millis() as u64).max(10) * 5,
+            admission,
         })
     }
 
@@ -147,7 +159,15 @@ impl Engine {
         self.ready.load(Ordering::SeqCst)
     }
 
+    /// Queues `job` unless the work ahead would keep it past its deadline or
+    /// the queue-wait limit, or the queue is full.
     fn submit(&self, job: Job) -> Result<(), ServeError> {
+        let rows = job.rows();
+        if let Job::Frame { job, .. } = &job {
+            self.admission
+                .try_admit(rows, job.deadline, Instant::now())
+                .map_err(overloaded)?;
+        }
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
             Ok(()) => {
@@ -156,13 +176,9 @@ impl Engine {
             }
             Err(e) => {
                 self.depth.fetch_sub(1, Ordering::SeqCst);
+                self.admission.withdraw(rows);
                 match e {
-                    TrySendError::Full(_) => {
-                        metrics::counter!(m::REJECTED_OVERLOAD).increment(1);
-                        Err(ServeError::Overloaded {
-                            retry_after_ms: self.retry_after_ms,
-                        })
-                    }
+                    TrySendError::Full(_) => Err(overloaded(self.admission.drain_time())),
                     TrySendError::Disconnected(_) => Err(ServeError::Unavailable(
                         "the model thread has stopped".into(),
                     )),
@@ -171,7 +187,15 @@ impl Engine {
         }
     }
 
-    /// Runs a frame's queries; fails fast with `Overloaded` when the queue is full.
+    /// Refuses a step at once when the work already ahead of it would keep it
+    /// past `budget` or the queue-wait limit: the check made before a frame
+    /// costs a decode.
+    pub fn check_room(&self, budget: Duration) -> Result<(), ServeError> {
+        self.admission.check(budget).map_err(overloaded)
+    }
+
+    /// Runs a frame's queries; fails fast with `Overloaded` when it would wait
+    /// too long or the queue is full.
     pub async fn run(&self, job: FrameJob) -> Result<FrameResult, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::Frame {
@@ -230,6 +254,7 @@ struct Worker {
     policy: Arc<Policy>,
     rx: mpsc::Receiver<Job>,
     depth: Arc<AtomicUsize>,
+    admission: Arc<Admission>,
     config: EngineConfig,
     live: Option<GreedyBatch<RowTag>>,
     active: HashMap<u64, ActiveJob>,
@@ -237,9 +262,10 @@ struct Worker {
 }
 
 impl Worker {
-    fn received(&self) {
+    fn received(&self, job: &Job) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
+        self.admission.taken(job.rows());
     }
 
     fn live_rows(&self) -> usize {
@@ -265,14 +291,24 @@ impl Worker {
     }
 
     fn run(&mut self) {
+        // Model time spent since a query last finished.
+        let mut busy = Duration::ZERO;
         loop {
             let Some(jobs) = self.gather() else {
                 return;
             };
+            let started = Instant::now();
             let outcome = catch_unwind(AssertUnwindSafe(|| {
                 self.admit(jobs);
-                self.decode_once();
+                self.decode_once()
             }));
+            busy += started.elapsed();
+            if let Ok(&finished) = outcome.as_ref() {
+                if finished > 0 {
+                    self.admission.record(finished, busy);
+                    busy = Duration::ZERO;
+                }
+            }
             if outcome.is_err() {
                 tracing::error!("the model panicked; failing the jobs in flight");
                 self.live = None;
@@ -282,6 +318,7 @@ impl Worker {
                     )));
                 }
             }
+            self.admission.set_live(self.live_rows());
         }
     }
 
@@ -293,7 +330,7 @@ impl Worker {
         let max = self.config.max_batch;
         if self.live_rows() == 0 {
             let first = self.rx.recv().ok()?;
-            self.received();
+            self.received(&first);
             let mut rows = first.rows();
             jobs.push(first);
             let until = Instant::now() + self.config.max_wait;
@@ -311,7 +348,7 @@ impl Worker {
                 }
                 match self.rx.recv_timeout(until - now) {
                     Ok(job) => {
-                        self.received();
+                        self.received(&job);
                         rows += job.rows();
                         jobs.push(job);
                     }
@@ -325,7 +362,7 @@ impl Worker {
             while rows < max {
                 match self.rx.try_recv() {
                     Ok(job) => {
-                        self.received();
+                        self.received(&job);
                         rows += job.rows();
                         jobs.push(job);
                     }
@@ -420,9 +457,10 @@ impl Worker {
         }
     }
 
-    fn decode_once(&mut self) {
+    /// One decode step of the live batch; the number of queries it finished.
+    fn decode_once(&mut self) -> usize {
         let Some(live) = self.live.as_mut() else {
-            return;
+            return 0;
         };
         let gone: Vec<u64> = self
             .active
@@ -440,7 +478,7 @@ impl Worker {
             }
         }
         if live.is_empty() {
-            return;
+            return 0;
         }
         let rows = live.len();
         metrics::histogram!(m::BATCH_SIZE).record(rows as f64);
@@ -460,9 +498,12 @@ impl Worker {
                 for (_, job) in self.active.drain() {
                     let _ = job.reply.send(Err(ServeError::Internal(e.to_string())));
                 }
-                return;
+                return 0;
             }
         };
+        let count = finished.len();
+        // Before any reply: a caller that steps again at once sees the rows gone.
+        self.admission.set_live(live.len());
         for f in finished {
             let Some(job) = self.active.get_mut(&f.tag.job) else {
                 continue;
@@ -491,6 +532,7 @@ impl Worker {
                 }));
             }
         }
+        count
     }
 
     fn run_beam(&mut self, beam: BeamJob) {

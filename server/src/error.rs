@@ -16,7 +16,7 @@ pub enum ServeError {
     NotFound(String),
     #[error("missing or invalid bearer token")]
     Unauthenticated,
-    #[error("the scheduler queue is full; retry after {retry_after_ms} ms")]
+    #[error("the server is overloaded: this step would wait past its deadline or --max-queue-wait-ms; retry after {retry_after_ms} ms")]
     Overloaded { retry_after_ms: u64 },
     #[error("the server holds its most sessions ({0}, --max-sessions); an idle one expires after --session-idle-secs")]
     TooManySessions(usize),

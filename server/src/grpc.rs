@@ -211,7 +211,7 @@ impl GrpcService {
         let span =
             tracing::info_span!("step", session = %req.session_id, step = tracing::field::Empty);
         async move {
-            check_deadline(deadline)?;
+            check_deadline(app, deadline)?;
             let valid = validate_step(&app.policy, raw_step(req)?).await?;
             let outcome = run_step(app, valid, deadline).await?;
             tracing::Span::current().record("step", outcome.step_index);

@@ -412,7 +412,7 @@ async fn step(
     let span = tracing::info_span!("step", session = %id, step = tracing::field::Empty);
     async move {
         let deadline = deadline(request.headers(), s.app.default_deadline)?;
-        check_deadline(deadline)?;
+        check_deadline(&s.app, deadline)?;
         let raw = step_from_request(id, request).await?;
         let valid = validate_step(&s.app.policy, raw).await?;
         let outcome = run_step(&s.app, valid, deadline).await?;

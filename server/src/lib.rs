@@ -8,6 +8,7 @@
 //! by `recorder.rs` before the response is sent. Metrics are declared in
 //! `metrics.rs`; errors map to gRPC and HTTP codes in `error.rs`.
 
+pub mod admission;
 pub mod app;
 pub mod auth;
 pub mod config;
@@ -107,6 +108,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             max_batch: config.max_batch,
             max_wait: Duration::from_millis(config.max_wait_ms),
             queue_capacity: config.queue_capacity,
+            max_queue_wait: Duration::from_millis(config.max_queue_wait_ms),
             threads: config.threads,
         },
     )?;

@@ -46,13 +46,14 @@ pub struct StepOutcome {
 /// No step finishes faster than this; a shorter deadline is refused at once.
 pub const MIN_DEADLINE: Duration = Duration::from_millis(1);
 
-/// Refuses a deadline too short to meet before any work is spent on it.
-pub fn check_deadline(deadline: Duration) -> Result<(), ServeError> {
+/// Refuses, before any work is spent on it, a step whose deadline is too
+/// short, or that the work already ahead of it would keep waiting too long.
+pub fn check_deadline(app: &AppState, deadline: Duration) -> Result<(), ServeError> {
     if deadline < MIN_DEADLINE {
         metrics::counter!(m::DROPPED_EXPIRED).increment(1);
         return Err(ServeError::DeadlineExceeded);
     }
-    Ok(())
+    app.engine.check_room(deadline)
 }
 
 pub fn unix_us() -> u64 {

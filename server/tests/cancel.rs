@@ -34,6 +34,7 @@ async fn a_job_whose_caller_has_gone_is_dropped_before_any_model_work() {
             max_batch: 64,
             max_wait: Duration::from_secs(2),
             queue_capacity: 8,
+            max_queue_wait: Duration::from_secs(60),
             threads: 1,
         },
     )

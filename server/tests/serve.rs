@@ -819,3 +819,62 @@ async fn a_failed_first_step_leaves_no_session_behind() {
     assert_eq!(err.code(), Code::NotFound);
     t.server.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn steps_that_would_wait_past_the_queue_wait_limit_are_refused_with_a_drain_hint() {
+    // A roomy queue: only the expected wait can refuse here.
+    let t = TestServer::start(|cfg| {
+        cfg.queue_capacity = 1024;
+        cfg.max_queue_wait_ms = 1;
+    })
+    .await;
+    let c = t.grpc().await;
+    // The first step measures the model's cost per query.
+    c.clone()
+        .step(step_req("measure", pb::QueryingMode::Sync))
+        .await
+        .unwrap();
+    let mut tasks = vec![];
+    for i in 0..64 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            c.step(step_req(&format!("burst-{i}"), pb::QueryingMode::Sync))
+                .await
+        }));
+    }
+    let (mut admitted, mut refused) = (0, 0);
+    for task in tasks {
+        match task.await.unwrap() {
+            Ok(_) => admitted += 1,
+            Err(status) => {
+                assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+                assert!(
+                    status.message().contains("--max-queue-wait-ms"),
+                    "{}",
+                    status.message()
+                );
+                let hint: u64 = status
+                    .metadata()
+                    .get("retry-after-ms")
+                    .expect("a retry hint")
+                    .to_str()
+                    .unwrap()
+                    .parse()
+                    .unwrap();
+                assert!(hint >= 1);
+                refused += 1;
+            }
+        }
+    }
+    assert!(admitted >= 1, "an idle server admits the first of a burst");
+    assert!(
+        refused >= 1,
+        "64 queued sync steps are more than 1 ms of model work"
+    );
+    // Once the burst has drained, steps are admitted again.
+    c.clone()
+        .step(step_req("after", pb::QueryingMode::Sync))
+        .await
+        .unwrap();
+    t.server.shutdown().await;
+}

@@ -19,7 +19,7 @@ use tracing::Instrument;
 
 use crate::app::AppState;
 use crate::error::ServeError;
-use crate::step::{run_step, StepOutcome};
+use crate::step::{check_deadline, run_step, StepOutcome};
 use crate::validation::{validate_step, Mode, RawStep};
 use codec::{Observation, ObservationKeys};
 
@@ -139,6 +139,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         client_time_unix_us: 0,
         resume: None,
     };
+    check_deadline(&s.app, s.app.default_deadline)?;
     let valid = validate_step(&s.app.policy, raw).await?;
     let outcome = run_step(&s.app, valid, s.app.default_deadline).await?;
     Ok(reply(&outcome))
