@@ -84,6 +84,8 @@ async fn main() {
     let mut cfg = ServerConfig::for_tests(dir.join("corrections.rthc"));
     cfg.queue_capacity = 1024;
     cfg.default_deadline_ms = 30_000;
+    // Latency under load is the measurement here: admit everything.
+    cfg.max_queue_wait_ms = 30_000;
     let server = rth_server::start(cfg.clone()).await.unwrap();
     server.wait_ready(Duration::from_secs(60)).await.unwrap();
     let addr = format!("http://{}", server.grpc_addr);
