@@ -1,24 +1,43 @@
-//! Load benchmark: `cargo bench -p rth-server`.
+//! Load benchmark: `cargo bench -p rth-server --bench load`.
 //!
 //! Starts the server in this process on 127.0.0.1 (embedded checkpoint,
-//! named in the table's title with whether it is trained; 1 model thread) and drives it over real gRPC with N concurrent synthetic
-//! sessions (N = 1, 4, 16, 64), each stepping a fixed number of times, for
-//! each mode. Prints one table: steps/s, client-side p50/p95/p99 step latency,
-//! mean decode batch size, and async/flat latency at the same N.
+//! named in the table's title with whether it is trained; 1 model thread) and
+//! drives it over real gRPC with N concurrent synthetic sessions, closed loop
+//! (N = 1, 4, 16, 64: each session steps again as soon as it has its reply),
+//! and with 16 sessions paced at 10 Hz (real arrivals). The machine's speed
+//! drifts, so the modes are measured interleaved: every round runs each mode
+//! once, and the table gives medians over rounds (steps/s, client-side
+//! p50/p99) with each mode's p50 over flat's taken within a round. The paced
+//! rows also give the share of async steps whose next motion was ready when
+//! the step arrived (from `rth_motion_waits_total`, where the server has it).
 
-use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
 
-const SESSIONS: [usize; 4] = [1, 4, 16, 64];
+const CLOSED_LOOP: [usize; 4] = [1, 4, 16, 64];
+const PACED_ROBOTS: usize = 16;
+const PACED_PERIOD: Duration = Duration::from_millis(100);
+const ROUNDS: usize = 5;
 const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
+const MODES: [(&str, pb::QueryingMode); 3] = [
+    ("flat", pb::QueryingMode::Flat),
+    ("async", pb::QueryingMode::Async),
+    ("sync", pb::QueryingMode::Sync),
+];
+
+#[derive(Clone, Copy)]
+enum Arrivals {
+    ClosedLoop,
+    Paced(Duration),
+}
 
 struct Run {
     steps_per_s: f64,
-    latencies_ms: Vec<f64>,
+    p50_ms: f64,
+    p99_ms: f64,
     mean_batch: f64,
 }
 
@@ -26,14 +45,19 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() as f64 - 1.0) * p).round() as usize]
 }
 
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    percentile(&v, 0.5)
+}
+
 async fn drive(
-    addr: &str,
+    client: &PolicyClient<tonic::transport::Channel>,
     sessions: usize,
     steps: usize,
     mode: pb::QueryingMode,
+    arrivals: Arrivals,
     tag: &str,
 ) -> Run {
-    let client = PolicyClient::connect(addr.to_string()).await.unwrap();
     let start = Instant::now();
     let mut tasks = Vec::new();
     for s in 0..sessions {
@@ -41,7 +65,16 @@ async fn drive(
         let session_id = format!("{tag}-{s}");
         tasks.push(tokio::spawn(async move {
             let mut out = Vec::new();
+            // Paced robots start spread over one period, as independent robots would.
+            let mut next = Instant::now();
+            if let Arrivals::Paced(period) = arrivals {
+                next += period.mul_f64(s as f64 / sessions as f64);
+            }
             for _ in 0..steps {
+                if let Arrivals::Paced(period) = arrivals {
+                    tokio::time::sleep_until(next.into()).await;
+                    next += period;
+                }
                 let req = pb::StepRequest {
                     session_id: session_id.clone(),
                     task: "pick the red cube".into(),
@@ -73,9 +106,33 @@ async fn drive(
     latencies.sort_by(|a, b| a.total_cmp(b));
     Run {
         steps_per_s: latencies.len() as f64 / elapsed,
-        latencies_ms: latencies,
+        p50_ms: percentile(&latencies, 0.5),
+        p99_ms: percentile(&latencies, 0.99),
         mean_batch: batch_sum / batch_n.max(1.0),
     }
+}
+
+/// `rth_motion_waits_total` by outcome, when the server exports it.
+async fn motion_waits(metrics_url: &str) -> Option<(f64, f64)> {
+    let text = reqwest::get(metrics_url).await.ok()?.text().await.ok()?;
+    let count = |outcome: &str| {
+        text.lines()
+            .find(|l| l.starts_with(&format!("rth_motion_waits_total{{outcome=\"{outcome}\"}}")))
+            .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+    };
+    Some((count("ready")?, count("waited")?))
+}
+
+struct Row {
+    label: String,
+    mode: &'static str,
+    steps: usize,
+    steps_per_s: Vec<f64>,
+    p50: Vec<f64>,
+    p99: Vec<f64>,
+    batch: Vec<f64>,
+    vs_flat: Vec<f64>,
+    motion_ready: Option<f64>,
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
@@ -86,59 +143,104 @@ async fn main() {
     cfg.default_deadline_ms = 30_000;
     // Latency under load is the measurement here: admit everything.
     cfg.max_queue_wait_ms = 30_000;
+    cfg.max_sessions = 100_000;
     let server = rth_server::start(cfg.clone()).await.unwrap();
     server.wait_ready(Duration::from_secs(60)).await.unwrap();
     let addr = format!("http://{}", server.grpc_addr);
-    let model = PolicyClient::connect(addr.clone())
-        .await
-        .unwrap()
+    let metrics_url = format!("http://{}/metrics", server.http_addr);
+    let client = PolicyClient::connect(addr.clone()).await.unwrap();
+    let model = client
+        .clone()
         .get_model(pb::GetModelRequest {})
         .await
         .unwrap()
         .into_inner();
-    let modes = [
-        ("flat", pb::QueryingMode::Flat),
-        ("async", pb::QueryingMode::Async),
-        ("sync", pb::QueryingMode::Sync),
-    ];
-    let mut p50: HashMap<(&str, usize), f64> = HashMap::new();
+    let mut scenarios: Vec<(String, usize, usize, Arrivals)> = CLOSED_LOOP
+        .iter()
+        .map(|&n| {
+            let steps = if n >= 64 { 4 } else { 8 };
+            (format!("{n} closed loop"), n, steps, Arrivals::ClosedLoop)
+        })
+        .collect();
+    scenarios.push((
+        format!("{PACED_ROBOTS} at 10 Hz"),
+        PACED_ROBOTS,
+        10,
+        Arrivals::Paced(PACED_PERIOD),
+    ));
     let mut rows = Vec::new();
-    for &n in &SESSIONS {
-        let steps = if n >= 64 { 8 } else { 20 };
-        for (name, mode) in modes {
-            // One warm-up step per session so async runs in its steady state (t > 0).
-            drive(&addr, n, 1, mode, &format!("{name}-{n}")).await;
-            let run = drive(&addr, n, steps, mode, &format!("{name}-{n}")).await;
-            let l = &run.latencies_ms;
-            p50.insert((name, n), percentile(l, 0.5));
-            rows.push((
-                n,
-                name,
-                run.steps_per_s,
-                percentile(l, 0.5),
-                percentile(l, 0.95),
-                percentile(l, 0.99),
-                run.mean_batch,
-                l.len(),
-            ));
+    for (label, n, steps, arrivals) in scenarios {
+        let mut runs: Vec<Row> = MODES
+            .iter()
+            .map(|(name, _)| Row {
+                label: label.clone(),
+                mode: name,
+                steps: 0,
+                steps_per_s: vec![],
+                p50: vec![],
+                p99: vec![],
+                batch: vec![],
+                vs_flat: vec![],
+                motion_ready: None,
+            })
+            .collect();
+        let mut ready = (0.0, 0.0);
+        for round in 0..ROUNDS {
+            let mut flat_p50 = f64::NAN;
+            for (i, (name, mode)) in MODES.iter().enumerate() {
+                let tag = format!("{label}-{name}-{round}");
+                // One warm-up step per session so async runs in its steady state (t > 0).
+                drive(&client, n, 1, *mode, Arrivals::ClosedLoop, &tag).await;
+                let before = motion_waits(&metrics_url).await;
+                let run = drive(&client, n, steps, *mode, arrivals, &tag).await;
+                if let (Some(b), Some(a), "async") =
+                    (before, motion_waits(&metrics_url).await, *name)
+                {
+                    ready.0 += a.0 - b.0;
+                    ready.1 += a.1 - b.1;
+                }
+                if *name == "flat" {
+                    flat_p50 = run.p50_ms;
+                }
+                let row = &mut runs[i];
+                row.steps += n * steps;
+                row.steps_per_s.push(run.steps_per_s);
+                row.p50.push(run.p50_ms);
+                row.p99.push(run.p99_ms);
+                row.batch.push(run.mean_batch);
+                row.vs_flat.push(run.p50_ms / flat_p50);
+            }
         }
+        if matches!(arrivals, Arrivals::Paced(_)) && ready.0 + ready.1 > 0.0 {
+            runs[1].motion_ready = Some(ready.0 / (ready.0 + ready.1));
+        }
+        rows.extend(runs);
     }
     server.shutdown().await;
     let _ = std::fs::remove_dir_all(&dir);
     println!(
-        "rth-server over gRPC on 127.0.0.1, embedded checkpoint {} ({}), {} model thread(s), max batch {}, max wait {} ms",
+        "rth-server over gRPC on 127.0.0.1, embedded checkpoint {} ({}), {} model thread(s), max batch {}, max wait {} ms; medians over {ROUNDS} interleaved rounds",
         model.name,
         if model.trained == Some(true) { "trained" } else { "UNTRAINED" },
         cfg.threads,
         cfg.max_batch,
         cfg.max_wait_ms
     );
-    println!("| sessions | mode  | steps | steps/s | p50 ms | p95 ms | p99 ms | mean batch | p50 vs flat |");
-    println!("|---------:|-------|------:|--------:|-------:|-------:|-------:|-----------:|------------:|");
-    for (n, name, sps, a, b, c, batch, count) in rows {
+    println!("| robots | mode | steps | steps/s | p50 ms | p99 ms | mean batch | p50 vs flat | next motion ready |");
+    println!("|--------|------|------:|--------:|-------:|-------:|-----------:|------------:|------------------:|");
+    for r in rows {
         println!(
-            "| {n:>8} | {name:<5} | {count:>5} | {sps:>7.1} | {a:>6.1} | {b:>6.1} | {c:>6.1} | {batch:>10.1} | {:>10.2}x |",
-            a / p50[&("flat", n)]
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2}x | {} |",
+            r.label,
+            r.mode,
+            r.steps,
+            median(r.steps_per_s),
+            median(r.p50),
+            median(r.p99),
+            median(r.batch),
+            median(r.vs_flat),
+            r.motion_ready
+                .map_or("-".to_string(), |s| format!("{:.1} %", s * 100.0)),
         );
     }
 }
