@@ -188,7 +188,7 @@ async fn main() {
         for round in 0..ROUNDS {
             let mut flat_p50 = f64::NAN;
             for (i, (name, mode)) in MODES.iter().enumerate() {
-                let tag = format!("{label}-{name}-{round}");
+                let tag = format!("{label}-{name}-{round}").replace(' ', "_");
                 // One warm-up step per session so async runs in its steady state (t > 0).
                 drive(&client, n, 1, *mode, Arrivals::ClosedLoop, &tag).await;
                 let before = motion_waits(&metrics_url).await;

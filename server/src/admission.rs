@@ -72,13 +72,9 @@ impl Admission {
         Ok(())
     }
 
-    /// Forgets a job that was admitted but never reached the model thread.
-    pub fn withdraw(&self, rows: usize) {
-        self.queued_rows.fetch_sub(rows, Ordering::SeqCst);
-    }
-
-    /// The model thread took a job of `rows` rows off the queue.
-    pub fn taken(&self, rows: usize) {
+    /// A job of `rows` rows left the queue: the model thread took it, or it
+    /// never reached the queue.
+    pub fn dequeued(&self, rows: usize) {
         self.queued_rows.fetch_sub(rows, Ordering::SeqCst);
     }
 
@@ -120,7 +116,7 @@ mod tests {
             a.try_admit(2, now + ms(1), now).is_ok(),
             "nothing measured yet"
         );
-        a.taken(2);
+        a.dequeued(2);
         a.record(2, ms(10));
         assert!(a.try_admit(2, now + ms(1), now).is_ok(), "nothing ahead");
     }
@@ -146,7 +142,7 @@ mod tests {
         );
         assert_eq!(a.check(ms(99)), Err(ms(100)), "but not a 99 ms deadline");
         // The queue drains: admitted again.
-        a.taken(2);
+        a.dequeued(2);
         a.set_live(0);
         assert!(a.try_admit(2, now + ms(2000), now).is_ok());
     }

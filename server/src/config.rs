@@ -24,9 +24,16 @@ pub struct ServerConfig {
     /// Most live queries decoded together.
     #[arg(long, env = "RTH_MAX_BATCH", default_value_t = 64)]
     pub max_batch: usize,
-    /// How long an idle model waits for a batch to form, in milliseconds.
+    /// Longest an idle model waits for a batch to form, in milliseconds; it
+    /// waits only while steps have lately been arriving closer together than
+    /// this (a lone robot's step starts at once).
     #[arg(long, env = "RTH_MAX_WAIT_MS", default_value_t = 2)]
     pub max_wait_ms: u64,
+    /// Longest an async step's next-step motion query stays out of the decode
+    /// batch while action rows decode, in milliseconds; it joins sooner when
+    /// nothing else is decoding or when its session's next step needs it.
+    #[arg(long, env = "RTH_MOTION_DEFER_MS", default_value_t = 20)]
+    pub motion_defer_ms: u64,
     /// Frame jobs that may wait for the model; beyond this requests get
     /// RESOURCE_EXHAUSTED / 429.
     #[arg(long, env = "RTH_QUEUE_CAPACITY", default_value_t = 256)]

@@ -1,17 +1,25 @@
 //! The model thread ("engine"): owns the batching loop. Request handlers send
 //! [`FrameJob`]s over a bounded queue and await a oneshot reply; the loop
 //!
-//! 1. waits for work (when idle, up to `max_wait` for a batch to form),
+//! 1. waits for work (when idle, up to `max_wait` for a batch to form, and
+//!    only when jobs have lately arrived closer together than that: see
+//!    [`crate::batching`]),
 //! 2. drops jobs whose deadline passed or whose caller has gone, counted,
 //!    before they cost a round (and a gone caller's queries between decode steps),
-//! 3. encodes each new frame once (the shared image state of its queries),
+//! 3. encodes each new frame once (the shared image state of all its queries),
 //! 4. prefills all new queries together and joins them to the live decode batch,
-//! 5. runs one decode step for every live query, replying to finished jobs,
+//! 5. runs one decode step for every live query; a job whose first queries
+//!    finish and that has a follow-up (the action query of a motion-first
+//!    step) prefills it over the same image state and joins it at once; a job
+//!    whose queries are all done is answered,
 //!
 //! and pulls newly queued jobs in between decode steps (continuous batching).
+//! An asynchronous step's next-step motion is answered separately: the step's
+//! reply goes out as soon as its action is decoded, and the motion query is
+//! deferred (see [`crate::batching::release`]) and answered on its own channel.
 //! Every batch formation is counted with its reason.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, TrySendError};
@@ -20,12 +28,14 @@ use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
 use rth_models::decoding::{GreedyBatch, QueryKind};
+use rth_models::model::ImageState;
 use rth_models::policy::RankedMotion;
 use rth_models::threads::model_thread_pool;
 use rth_models::{Policy, PrefillItem};
 use tokio::sync::oneshot;
 
 use crate::admission::Admission;
+use crate::batching::{self, ArrivalGaps};
 use crate::error::ServeError;
 use crate::metrics as m;
 
@@ -33,12 +43,14 @@ use crate::metrics as m;
 pub struct EngineConfig {
     /// Most live queries in one decode batch.
     pub max_batch: usize,
-    /// How long an idle engine waits for more work to form a batch.
+    /// Longest an idle engine waits for more work to form a batch.
     pub max_wait: Duration,
     /// Frame jobs that may wait in the queue.
     pub queue_capacity: usize,
     /// A frame job expected to wait longer than this for the model is refused.
     pub max_queue_wait: Duration,
+    /// Longest a deferred next-step motion waits for step rows to clear.
+    pub motion_defer: Duration,
     pub threads: usize,
 }
 
@@ -48,14 +60,50 @@ pub struct QuerySpec {
     pub prompt: Vec<u32>,
 }
 
+/// Builds a job's second queries from the tokens of its first ones.
+pub type FollowUp = Box<dyn FnOnce(&[Vec<u32>]) -> Result<Vec<QuerySpec>, ServeError> + Send>;
+
+/// An asynchronous step's next-step motion query: decoded after the step is
+/// answered, over the same image state, and answered on `reply`.
+pub struct NextMotion {
+    pub prompt: Vec<u32>,
+    /// Set when the session's next step is waiting for this motion.
+    pub wanted: Arc<AtomicBool>,
+    pub reply: oneshot::Sender<Result<Vec<u32>, ServeError>>,
+}
+
 /// A frame and the queries to run over it, sharing one image encoding.
 pub struct FrameJob {
     pub pixels: Tensor,
     pub queries: Vec<QuerySpec>,
+    /// Queries that run over the same frame once `queries` are decoded,
+    /// without queueing again; their tokens follow in the result.
+    pub follow_up: Option<FollowUp>,
+    pub next_motion: Option<NextMotion>,
     pub deadline: Instant,
 }
 
-/// Results of a frame job, one token list per query, in order.
+impl FrameJob {
+    pub fn new(pixels: Tensor, queries: Vec<QuerySpec>, deadline: Instant) -> Self {
+        Self {
+            pixels,
+            queries,
+            follow_up: None,
+            next_motion: None,
+            deadline,
+        }
+    }
+
+    /// Query rows it will cost (a follow-up counted as one).
+    fn rows(&self) -> usize {
+        self.queries.len()
+            + usize::from(self.follow_up.is_some())
+            + usize::from(self.next_motion.is_some())
+    }
+}
+
+/// Results of a frame job, one token list per query (the follow-up's after
+/// the first ones), in order.
 #[derive(Debug, Clone)]
 pub struct FrameResult {
     pub tokens: Vec<Vec<u32>>,
@@ -63,6 +111,8 @@ pub struct FrameResult {
     pub model_time: Duration,
     /// Largest decode batch each query ran in.
     pub batch_sizes: Vec<u32>,
+    /// Decoding rounds one after another: 2 with a follow-up.
+    pub rounds: u32,
 }
 
 struct BeamJob {
@@ -85,7 +135,7 @@ enum Job {
 impl Job {
     fn rows(&self) -> usize {
         match self {
-            Job::Frame { job, .. } => job.queries.len(),
+            Job::Frame { job, .. } => job.rows(),
             Job::Beam(_) => 0,
         }
     }
@@ -98,6 +148,7 @@ pub struct Engine {
     depth: Arc<AtomicUsize>,
     ready: Arc<AtomicBool>,
     admission: Arc<Admission>,
+    arrivals: Arc<ArrivalGaps>,
 }
 
 fn overloaded(retry_after: Duration) -> ServeError {
@@ -105,6 +156,10 @@ fn overloaded(retry_after: Duration) -> ServeError {
     ServeError::Overloaded {
         retry_after_ms: (retry_after.as_millis() as u64).max(1),
     }
+}
+
+fn dropped_job() -> ServeError {
+    ServeError::Internal("the model thread dropped a job".into())
 }
 
 impl Engine {
@@ -123,14 +178,18 @@ impl Engine {
         let depth = Arc::new(AtomicUsize::new(0));
         let ready = Arc::new(AtomicBool::new(false));
         let admission = Arc::new(Admission::new(config.max_queue_wait));
+        let arrivals = Arc::new(ArrivalGaps::default());
         let mut worker = Worker {
             policy,
             rx,
             depth: depth.clone(),
             admission: admission.clone(),
+            arrivals: arrivals.clone(),
             config: config.clone(),
             live: None,
             active: HashMap::new(),
+            deferred: VecDeque::new(),
+            motions: HashMap::new(),
             next_id: 0,
         };
         let ready_flag = ready.clone();
@@ -152,6 +211,7 @@ impl Engine {
             depth,
             ready,
             admission,
+            arrivals,
         })
     }
 
@@ -168,6 +228,7 @@ impl Engine {
                 .try_admit(rows, job.deadline, Instant::now())
                 .map_err(overloaded)?;
         }
+        self.arrivals.record(Instant::now());
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
             Ok(()) => {
@@ -176,7 +237,7 @@ impl Engine {
             }
             Err(e) => {
                 self.depth.fetch_sub(1, Ordering::SeqCst);
-                self.admission.withdraw(rows);
+                self.admission.dequeued(rows);
                 match e {
                     TrySendError::Full(_) => Err(overloaded(self.admission.drain_time())),
                     TrySendError::Disconnected(_) => Err(ServeError::Unavailable(
@@ -203,11 +264,7 @@ impl Engine {
             enqueued: Instant::now(),
             reply,
         })?;
-        rx.await.unwrap_or_else(|_| {
-            Err(ServeError::Internal(
-                "the model thread dropped a job".into(),
-            ))
-        })
+        rx.await.unwrap_or_else(|_| Err(dropped_job()))
     }
 
     /// Top-k motions by beam search, run on the model thread between decode steps.
@@ -226,24 +283,43 @@ impl Engine {
             top_k,
             reply,
         }))?;
-        rx.await.unwrap_or_else(|_| {
-            Err(ServeError::Internal(
-                "the model thread dropped a job".into(),
-            ))
-        })
+        rx.await.unwrap_or_else(|_| Err(dropped_job()))
     }
+}
+
+/// A next-step motion that waits to join the decode batch.
+struct DeferredMotion {
+    image: Arc<ImageState>,
+    motion: NextMotion,
+    since: Instant,
+}
+
+/// A next-step motion in the decode batch.
+struct LiveMotion {
+    reply: oneshot::Sender<Result<Vec<u32>, ServeError>>,
+    since: Instant,
 }
 
 struct ActiveJob {
     reply: oneshot::Sender<Result<FrameResult, ServeError>>,
-    tokens: Vec<Option<Vec<u32>>>,
+    image: Arc<ImageState>,
     kinds: Vec<QueryKind>,
+    tokens: Vec<Option<Vec<u32>>>,
     batch_sizes: Vec<u32>,
+    follow_up: Option<FollowUp>,
+    rounds: u32,
     queue_wait: Duration,
     admitted: Instant,
 }
 
+impl ActiveJob {
+    fn is_done(&self) -> bool {
+        self.follow_up.is_none() && self.tokens.iter().all(Option::is_some)
+    }
+}
+
 /// A live query: which job it belongs to and which of its queries it is.
+/// Next-step motions have jobs of their own (in `Worker::motions`).
 #[derive(Clone, Copy)]
 struct RowTag {
     job: u64,
@@ -255,21 +331,41 @@ struct Worker {
     rx: mpsc::Receiver<Job>,
     depth: Arc<AtomicUsize>,
     admission: Arc<Admission>,
+    arrivals: Arc<ArrivalGaps>,
     config: EngineConfig,
     live: Option<GreedyBatch<RowTag>>,
     active: HashMap<u64, ActiveJob>,
+    deferred: VecDeque<DeferredMotion>,
+    motions: HashMap<u64, LiveMotion>,
     next_id: u64,
+}
+
+fn query_label(kind: QueryKind) -> &'static str {
+    match kind {
+        QueryKind::Motion => "motion",
+        QueryKind::Action => "action",
+    }
 }
 
 impl Worker {
     fn received(&self, job: &Job) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
-        self.admission.taken(job.rows());
+        self.admission.dequeued(job.rows());
     }
 
     fn live_rows(&self) -> usize {
         self.live.as_ref().map_or(0, |l| l.len())
+    }
+
+    /// Rows the model thread holds: decoding, or deferred until they decode.
+    fn held_rows(&self) -> usize {
+        self.live_rows() + self.deferred.len()
+    }
+
+    fn next_id(&mut self) -> u64 {
+        self.next_id += 1;
+        self.next_id
     }
 
     /// One async step on a gray frame, so the first request pays no warm-up.
@@ -300,6 +396,7 @@ impl Worker {
             let started = Instant::now();
             let outcome = catch_unwind(AssertUnwindSafe(|| {
                 self.admit(jobs);
+                self.release_deferred();
                 self.decode_once()
             }));
             busy += started.elapsed();
@@ -311,36 +408,56 @@ impl Worker {
             }
             if outcome.is_err() {
                 tracing::error!("the model panicked; failing the jobs in flight");
-                self.live = None;
-                for (_, job) in self.active.drain() {
-                    let _ = job.reply.send(Err(ServeError::Internal(
-                        "the model failed on this batch".into(),
-                    )));
-                }
+                self.fail_all("the model failed on this batch");
             }
-            self.admission.set_live(self.live_rows());
+            self.admission.set_live(self.held_rows());
+        }
+    }
+
+    /// Fails every job and next motion the model thread holds.
+    fn fail_all(&mut self, why: &str) {
+        self.live = None;
+        for (_, job) in self.active.drain() {
+            let _ = job.reply.send(Err(ServeError::Internal(why.to_string())));
+        }
+        for (_, motion) in self.motions.drain() {
+            let _ = motion
+                .reply
+                .send(Err(ServeError::Internal(why.to_string())));
+        }
+        for d in self.deferred.drain(..) {
+            let _ = d
+                .motion
+                .reply
+                .send(Err(ServeError::Internal(why.to_string())));
         }
     }
 
     /// The next jobs to admit: when idle, block for one and wait up to
-    /// `max_wait` for more; when decoding, take whatever is queued, up to capacity.
-    /// `None` once every sender is gone and nothing is left.
+    /// `max_wait` for more if arrivals are that close together; when
+    /// decoding (or holding deferred motions), take whatever is queued, up to
+    /// capacity. `None` once every sender is gone and nothing is left.
     fn gather(&mut self) -> Option<Vec<Job>> {
         let mut jobs = Vec::new();
         let max = self.config.max_batch;
-        if self.live_rows() == 0 {
+        if self.held_rows() == 0 {
             let first = self.rx.recv().ok()?;
             self.received(&first);
             let mut rows = first.rows();
             jobs.push(first);
-            let until = Instant::now() + self.config.max_wait;
+            let wait = if self.arrivals.worth_waiting(self.config.max_wait) {
+                self.config.max_wait
+            } else {
+                Duration::ZERO
+            };
+            let until = Instant::now() + wait;
             let reason = loop {
                 if rows >= max {
                     break "full";
                 }
                 let now = Instant::now();
                 if now >= until {
-                    break if self.config.max_wait.is_zero() {
+                    break if wait.is_zero() {
                         "idle"
                     } else {
                         "wait_expired"
@@ -407,24 +524,67 @@ impl Worker {
         }
         let pixels: Vec<Tensor> = frames.iter().map(|(j, _, _)| j.pixels.clone()).collect();
         let admitted = Instant::now();
-        let prefilled = self.policy.encode_pixels(&pixels).and_then(|images| {
-            let items: Vec<PrefillItem> = frames
+        let images = match self.policy.encode_pixels(&pixels) {
+            Ok(images) => images,
+            Err(e) => {
+                for (_, reply, _) in frames {
+                    let _ = reply.send(Err(ServeError::Internal(e.to_string())));
+                }
+                return;
+            }
+        };
+        let mut new = Vec::with_capacity(frames.len());
+        for ((job, reply, wait), image) in frames.into_iter().zip(images) {
+            let id = self.next_id();
+            if let Some(motion) = job.next_motion {
+                self.deferred.push_back(DeferredMotion {
+                    image: image.clone(),
+                    motion,
+                    since: admitted,
+                });
+            }
+            self.active.insert(
+                id,
+                ActiveJob {
+                    reply,
+                    image,
+                    kinds: vec![],
+                    tokens: vec![],
+                    batch_sizes: vec![],
+                    follow_up: job.follow_up,
+                    rounds: 1,
+                    queue_wait: wait,
+                    admitted,
+                },
+            );
+            new.push((id, job.queries));
+        }
+        self.join_queries(new);
+    }
+
+    /// Prefills queries of active jobs over their frames' image states, all
+    /// together, and joins them to the live decode batch.
+    fn join_queries(&mut self, new: Vec<(u64, Vec<QuerySpec>)>) {
+        let prefilled = {
+            let items: Vec<PrefillItem> = new
                 .iter()
-                .zip(&images)
-                .flat_map(|((job, _, _), image)| {
-                    job.queries.iter().map(move |q| PrefillItem {
+                .flat_map(|(id, queries)| {
+                    let image = &self.active[id].image;
+                    queries.iter().map(move |q| PrefillItem {
                         image,
                         prompt: &q.prompt,
                     })
                 })
                 .collect();
             self.policy.model.prefill(&items)
-        });
+        };
         let prefilled = match prefilled {
             Ok(p) => p,
             Err(e) => {
-                for (_, reply, _) in frames {
-                    let _ = reply.send(Err(ServeError::Internal(e.to_string())));
+                for (id, _) in new {
+                    if let Some(job) = self.active.remove(&id) {
+                        let _ = job.reply.send(Err(ServeError::Internal(e.to_string())));
+                    }
                 }
                 return;
             }
@@ -433,50 +593,135 @@ impl Worker {
             .live
             .get_or_insert_with(|| GreedyBatch::new(&self.policy.model, false));
         let mut prefilled = prefilled.into_iter();
-        for (job, reply, wait) in frames {
-            let id = self.next_id;
-            self.next_id += 1;
-            let kinds: Vec<QueryKind> = job.queries.iter().map(|q| q.kind).collect();
-            for (query, &kind) in kinds.iter().enumerate() {
-                let q = prefilled.next().expect("one prefilled query per spec");
-                if let Err(e) = live.join(RowTag { job: id, query }, kind, Arc::new(q)) {
+        for (id, queries) in new {
+            let job = self.active.get_mut(&id).expect("active until answered");
+            for q in queries {
+                let query = job.tokens.len();
+                job.tokens.push(None);
+                job.batch_sizes.push(0);
+                job.kinds.push(q.kind);
+                let p = prefilled.next().expect("one prefilled query per spec");
+                if let Err(e) = live.join(RowTag { job: id, query }, q.kind, Arc::new(p)) {
                     tracing::error!("cannot join the decode batch: {e}");
                 }
             }
-            self.active.insert(
+        }
+    }
+
+    /// Joins the deferred next-step motions that are due (see
+    /// [`batching::release`]) to the live batch; drops those nobody awaits.
+    fn release_deferred(&mut self) {
+        let before = self.deferred.len();
+        self.deferred.retain(|d| !d.motion.reply.is_closed());
+        if self.deferred.len() < before {
+            metrics::counter!(m::DROPPED_CANCELLED)
+                .increment((before - self.deferred.len()) as u64);
+        }
+        if self.deferred.is_empty() {
+            return;
+        }
+        let now = Instant::now();
+        let view: Vec<batching::Deferred> = self
+            .deferred
+            .iter()
+            .map(|d| batching::Deferred {
+                wanted: d.motion.wanted.load(Ordering::SeqCst),
+                waited: now - d.since,
+            })
+            .collect();
+        let live_rows = self.live_rows();
+        let chosen = batching::release(
+            &view,
+            live_rows - self.motions.len(),
+            self.config.max_batch.saturating_sub(live_rows),
+            self.config.motion_defer,
+        );
+        if chosen.is_empty() {
+            return;
+        }
+        let mut taken: Vec<DeferredMotion> = chosen
+            .iter()
+            .rev()
+            .filter_map(|&i| self.deferred.remove(i))
+            .collect();
+        taken.reverse();
+        let prefilled = {
+            let items: Vec<PrefillItem> = taken
+                .iter()
+                .map(|d| PrefillItem {
+                    image: &d.image,
+                    prompt: &d.motion.prompt,
+                })
+                .collect();
+            self.policy.model.prefill(&items)
+        };
+        let prefilled = match prefilled {
+            Ok(p) => p,
+            Err(e) => {
+                for d in taken {
+                    let _ = d
+                        .motion
+                        .reply
+                        .send(Err(ServeError::Internal(e.to_string())));
+                }
+                return;
+            }
+        };
+        for (d, p) in taken.into_iter().zip(prefilled) {
+            let id = self.next_id();
+            let live = self
+                .live
+                .get_or_insert_with(|| GreedyBatch::new(&self.policy.model, false));
+            if let Err(e) = live.join(RowTag { job: id, query: 0 }, QueryKind::Motion, Arc::new(p))
+            {
+                tracing::error!("cannot join the decode batch: {e}");
+                continue;
+            }
+            self.motions.insert(
                 id,
-                ActiveJob {
-                    reply,
-                    tokens: vec![None; kinds.len()],
-                    batch_sizes: vec![0; kinds.len()],
-                    kinds,
-                    queue_wait: wait,
-                    admitted,
+                LiveMotion {
+                    reply: d.motion.reply,
+                    since: d.since,
                 },
             );
         }
     }
 
-    /// One decode step of the live batch; the number of queries it finished.
-    fn decode_once(&mut self) -> usize {
-        let Some(live) = self.live.as_mut() else {
-            return 0;
-        };
+    /// Drops the live rows of jobs and next motions whose caller has gone.
+    fn drop_cancelled(&mut self) {
         let gone: Vec<u64> = self
             .active
             .iter()
             .filter(|(_, job)| job.reply.is_closed())
             .map(|(id, _)| *id)
+            .chain(
+                self.motions
+                    .iter()
+                    .filter(|(_, motion)| motion.reply.is_closed())
+                    .map(|(id, _)| *id),
+            )
             .collect();
-        if !gone.is_empty() {
-            for id in &gone {
-                self.active.remove(id);
-            }
-            metrics::counter!(m::DROPPED_CANCELLED).increment(gone.len() as u64);
+        if gone.is_empty() {
+            return;
+        }
+        for id in &gone {
+            self.active.remove(id);
+            self.motions.remove(id);
+        }
+        metrics::counter!(m::DROPPED_CANCELLED).increment(gone.len() as u64);
+        if let Some(live) = self.live.as_mut() {
             if let Err(e) = live.retain(|tag| !gone.contains(&tag.job)) {
                 tracing::error!("cannot drop cancelled queries: {e}");
             }
         }
+    }
+
+    /// One decode step of the live batch; the number of queries it finished.
+    fn decode_once(&mut self) -> usize {
+        self.drop_cancelled();
+        let Some(live) = self.live.as_mut() else {
+            return 0;
+        };
         if live.is_empty() {
             return 0;
         }
@@ -494,43 +739,60 @@ impl Worker {
             Ok(f) => f,
             Err(e) => {
                 tracing::error!("decode step failed: {e}");
-                self.live = None;
-                for (_, job) in self.active.drain() {
-                    let _ = job.reply.send(Err(ServeError::Internal(e.to_string())));
-                }
+                self.fail_all(&e.to_string());
                 return 0;
             }
         };
         let count = finished.len();
         // Before any reply: a caller that steps again at once sees the rows gone.
-        self.admission.set_live(live.len());
+        self.admission.set_live(self.held_rows());
+        let mut follow_ups = Vec::new();
         for f in finished {
+            if let Some(motion) = self.motions.remove(&f.tag.job) {
+                metrics::histogram!(m::QUERY_DURATION, "query" => "next_motion")
+                    .record(motion.since.elapsed().as_secs_f64());
+                let _ = motion.reply.send(Ok(f.tokens));
+                continue;
+            }
             let Some(job) = self.active.get_mut(&f.tag.job) else {
                 continue;
             };
             job.tokens[f.tag.query] = Some(f.tokens);
-            if job.tokens.iter().all(Option::is_some) {
-                let job = self.active.remove(&f.tag.job).expect("present above");
-                let model_time = job.admitted.elapsed();
-                for kind in &job.kinds {
-                    let label = match kind {
-                        QueryKind::Motion => "motion",
-                        QueryKind::Action => "action",
-                    };
-                    metrics::histogram!(m::QUERY_DURATION, "query" => label)
-                        .record(model_time.as_secs_f64());
-                }
-                let _ = job.reply.send(Ok(FrameResult {
-                    tokens: job
-                        .tokens
-                        .into_iter()
-                        .map(|t| t.expect("all some"))
-                        .collect(),
-                    queue_wait: job.queue_wait,
-                    model_time,
-                    batch_sizes: job.batch_sizes,
-                }));
+            if !job.tokens.iter().all(Option::is_some) {
+                continue;
             }
+            if let Some(follow_up) = job.follow_up.take() {
+                let tokens: Vec<Vec<u32>> = job.tokens.iter().flatten().cloned().collect();
+                match follow_up(&tokens) {
+                    Ok(queries) => {
+                        job.rounds += 1;
+                        follow_ups.push((f.tag.job, queries));
+                        continue;
+                    }
+                    Err(e) => {
+                        let job = self.active.remove(&f.tag.job).expect("present above");
+                        let _ = job.reply.send(Err(e));
+                        continue;
+                    }
+                }
+            }
+            let job = self.active.remove(&f.tag.job).expect("present above");
+            debug_assert!(job.is_done());
+            let model_time = job.admitted.elapsed();
+            for &kind in &job.kinds {
+                metrics::histogram!(m::QUERY_DURATION, "query" => query_label(kind))
+                    .record(model_time.as_secs_f64());
+            }
+            let _ = job.reply.send(Ok(FrameResult {
+                tokens: job.tokens.into_iter().flatten().collect(),
+                queue_wait: job.queue_wait,
+                model_time,
+                batch_sizes: job.batch_sizes,
+                rounds: job.rounds,
+            }));
+        }
+        if !follow_ups.is_empty() {
+            self.join_queries(follow_ups);
         }
         count
     }

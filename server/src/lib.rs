@@ -11,6 +11,7 @@
 pub mod admission;
 pub mod app;
 pub mod auth;
+pub mod batching;
 pub mod config;
 pub mod connections;
 pub mod embedded;
@@ -109,6 +110,7 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             max_wait: Duration::from_millis(config.max_wait_ms),
             queue_capacity: config.queue_capacity,
             max_queue_wait: Duration::from_millis(config.max_queue_wait_ms),
+            motion_defer: Duration::from_millis(config.motion_defer_ms),
             threads: config.threads,
         },
     )?;

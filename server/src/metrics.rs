@@ -26,6 +26,8 @@ pub const OPEN_CONNECTIONS: &str = "rth_open_connections";
 pub const CONNECTIONS_REFUSED: &str = "rth_connections_refused_total";
 pub const CONNECTIONS_CLOSED: &str = "rth_connections_closed_total";
 pub const ACCEPT_ERRORS: &str = "rth_accept_errors_total";
+pub const MOTION_WAIT: &str = "rth_motion_wait_seconds";
+pub const MOTION_WAITS: &str = "rth_motion_waits_total";
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0,
@@ -73,6 +75,9 @@ fn register_at_zero() {
     for mode in crate::validation::MODE_NAMES {
         metrics::counter!(MODEL_ROUNDS, "mode" => *mode).absolute(0);
     }
+    for outcome in ["ready", "waited", "failed"] {
+        metrics::counter!(MOTION_WAITS, "outcome" => outcome).absolute(0);
+    }
     for reason in ["idle", "no_request"] {
         metrics::counter!(CONNECTIONS_CLOSED, "reason" => reason).absolute(0);
     }
@@ -88,7 +93,17 @@ fn describe() {
     describe_histogram!(
         QUERY_DURATION,
         Unit::Seconds,
-        "Model time of a frame's queries, by query kind (motion, action)"
+        "Model time of a frame's queries, by query kind (motion, action, next_motion: from deferral to decoded)"
+    );
+    describe_histogram!(
+        MOTION_WAIT,
+        Unit::Seconds,
+        "Time an async step waited for its previous step's motion, still decoding (0 when ready)"
+    );
+    describe_counter!(
+        MOTION_WAITS,
+        Unit::Count,
+        "Async steps by whether the previous step's motion was ready (ready, waited, failed)"
     );
     describe_histogram!(
         QUEUE_WAIT,

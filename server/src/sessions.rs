@@ -5,11 +5,12 @@
 //! previous one (and so its motion query) is still running waits for it.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tokio::sync::broadcast;
+use tokio::sync::{broadcast, watch};
 
 use crate::error::ServeError;
 
@@ -46,6 +47,46 @@ pub struct SessionState {
     /// Last motion a motion query produced (fixed-frequency mode reuses it).
     pub last_predicted: Option<String>,
     pub correction: Option<Correction>,
+    /// The next-step motion of the last async step, while it is still being
+    /// decoded (the step was answered as soon as its action was).
+    pub pending_motion: Option<PendingMotion>,
+}
+
+/// A next-step motion being decoded; `None` once done means it failed.
+pub type MotionOutcome = Option<Option<String>>;
+
+/// A handle on a next-step motion still being decoded.
+#[derive(Debug, Clone)]
+pub struct PendingMotion {
+    /// Tells the model thread that the session's next step waits for it.
+    pub wanted: Arc<AtomicBool>,
+    pub done: watch::Receiver<MotionOutcome>,
+}
+
+impl PendingMotion {
+    /// A pending motion and the sender that completes it.
+    pub fn new() -> (Self, watch::Sender<MotionOutcome>) {
+        let (tx, done) = watch::channel(None);
+        let pending = Self {
+            wanted: Arc::new(AtomicBool::new(false)),
+            done,
+        };
+        (pending, tx)
+    }
+
+    pub fn is(&self, other: &PendingMotion) -> bool {
+        Arc::ptr_eq(&self.wanted, &other.wanted)
+    }
+
+    /// Waits for the motion, asking the model thread to decode it now; `None`
+    /// when it failed.
+    pub async fn wait(mut self) -> Option<String> {
+        self.wanted.store(true, Ordering::SeqCst);
+        match self.done.wait_for(Option::is_some).await {
+            Ok(outcome) => outcome.clone().flatten(),
+            Err(_) => None,
+        }
+    }
 }
 
 impl SessionState {

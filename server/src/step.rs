@@ -11,10 +11,10 @@ use rth_models::decoding::QueryKind;
 use serde::Serialize;
 
 use crate::app::AppState;
-use crate::engine::{FrameJob, QuerySpec};
+use crate::engine::{FollowUp, FrameJob, NextMotion, QuerySpec};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::sessions::{correction_view, NamedValue, SessionEvent};
+use crate::sessions::{correction_view, NamedValue, PendingMotion, Session, SessionEvent};
 use crate::validation::{Mode, ResumeCorrection, ResumeState, ValidStep};
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -72,19 +72,25 @@ struct Rounds<'a> {
 
 impl Rounds<'_> {
     async fn run(&mut self, queries: Vec<QuerySpec>) -> Result<Vec<Vec<u32>>, ServeError> {
-        let result = self
-            .app
-            .engine
-            .run(FrameJob {
-                pixels: self.pixels.clone(),
-                queries,
-                deadline: self.deadline,
-            })
-            .await?;
+        self.run_job(queries, None, None).await
+    }
+
+    /// Runs `queries` (then `follow_up`'s) over the frame; `next_motion` is
+    /// answered on its own channel, after this returns.
+    async fn run_job(
+        &mut self,
+        queries: Vec<QuerySpec>,
+        follow_up: Option<FollowUp>,
+        next_motion: Option<NextMotion>,
+    ) -> Result<Vec<Vec<u32>>, ServeError> {
+        let mut job = FrameJob::new(self.pixels.clone(), queries, self.deadline);
+        job.follow_up = follow_up;
+        job.next_motion = next_motion;
+        let result = self.app.engine.run(job).await?;
         self.timings.queue_wait_ms += result.queue_wait.as_secs_f64() * 1e3;
         self.timings.model_ms += result.model_time.as_secs_f64() * 1e3;
         self.timings.batch_sizes.extend(&result.batch_sizes);
-        self.timings.model_rounds += 1;
+        self.timings.model_rounds += result.rounds;
         Ok(result.tokens)
     }
 
@@ -128,18 +134,127 @@ impl Rounds<'_> {
             .map_err(|e| ServeError::Internal(e.to_string()))
     }
 
-    /// Motion query alone, then the action query with `correction` or that motion.
+    /// The motion query, and the action query with `correction` or, without
+    /// one, with the decoded motion (a follow-up over the same image state).
     async fn motion_then_action(
         &mut self,
         task: &str,
         correction: Option<&str>,
     ) -> Result<(Vec<u32>, String, String), ServeError> {
-        let predicted = self.run(vec![self.motion(task)?]).await?.remove(0);
-        let predicted = self.text(&predicted)?;
-        let used = correction.unwrap_or(&predicted).to_string();
-        let action = self.run(vec![self.action(task, &used)?]).await?.remove(0);
-        Ok((action, used, predicted))
+        if let Some(used) = correction {
+            let out = self
+                .run(vec![self.motion(task)?, self.action(task, used)?])
+                .await?;
+            return Ok((out[1].clone(), used.to_string(), self.text(&out[0])?));
+        }
+        let policy = self.app.policy.clone();
+        let task_text = task.to_string();
+        let action_for: FollowUp = Box::new(move |tokens| {
+            let motion = policy
+                .motion_text(&tokens[0])
+                .map_err(|e| ServeError::Internal(e.to_string()))?;
+            let prompt = policy
+                .action_prompt(&task_text, &motion)
+                .map_err(|e| ServeError::from_model("task", e))?;
+            Ok(vec![QuerySpec {
+                kind: QueryKind::Action,
+                prompt,
+            }])
+        });
+        let mut out = self
+            .run_job(vec![self.motion(task)?], Some(action_for), None)
+            .await?;
+        let predicted = self.text(&out[0])?;
+        Ok((out.swap_remove(1), predicted.clone(), predicted))
     }
+
+    /// The action query with `used`; the next-step motion is decoded after
+    /// the reply and completes `pending`.
+    async fn action_first(
+        &mut self,
+        task: &str,
+        used: &str,
+    ) -> Result<(Vec<u32>, DeferredMotion), ServeError> {
+        let (pending, done) = PendingMotion::new();
+        let (reply, tokens) = tokio::sync::oneshot::channel();
+        let next = NextMotion {
+            prompt: self.motion(task)?.prompt,
+            wanted: pending.wanted.clone(),
+            reply,
+        };
+        let mut out = self
+            .run_job(vec![self.action(task, used)?], None, Some(next))
+            .await?;
+        Ok((
+            out.swap_remove(0),
+            DeferredMotion {
+                pending,
+                done,
+                tokens,
+            },
+        ))
+    }
+}
+
+/// An async step's next-step motion, decoded after the step's reply.
+struct DeferredMotion {
+    pending: PendingMotion,
+    done: tokio::sync::watch::Sender<crate::sessions::MotionOutcome>,
+    tokens: tokio::sync::oneshot::Receiver<Result<Vec<u32>, ServeError>>,
+}
+
+impl DeferredMotion {
+    /// Once decoded: writes the motion to the session (unless a later step
+    /// has replaced it), wakes a step waiting for it and tells the watchers
+    /// about `event`'s step, now with its predicted motion.
+    async fn complete(self, app: Arc<AppState>, session: Arc<Session>, mut event: SessionEvent) {
+        let motion = match self.tokens.await {
+            Ok(Ok(tokens)) => app.policy.motion_text(&tokens).ok(),
+            Ok(Err(e)) => {
+                tracing::warn!(session = %session.id, "next-step motion failed: {e}");
+                None
+            }
+            Err(_) => None,
+        };
+        {
+            let mut state = session.state.lock().expect("not poisoned");
+            if state
+                .pending_motion
+                .as_ref()
+                .is_some_and(|p| p.is(&self.pending))
+            {
+                state.next_motion = motion.clone();
+                state.last_predicted = motion.clone();
+                state.pending_motion = None;
+            }
+        }
+        let _ = self.done.send(Some(motion.clone()));
+        event.predicted_motion = motion.unwrap_or_default();
+        event.server_time_unix_us = unix_us();
+        session.publish(event);
+    }
+}
+
+/// The previous step's motion, waiting (within the deadline) for it if it is
+/// still being decoded; `None` if that failed.
+async fn previous_motion(
+    pending: Option<PendingMotion>,
+    ready: Option<String>,
+    deadline: Instant,
+) -> Result<Option<String>, ServeError> {
+    let Some(pending) = pending else {
+        metrics::counter!(m::MOTION_WAITS, "outcome" => "ready").increment(1);
+        metrics::histogram!(m::MOTION_WAIT).record(0.0);
+        return Ok(ready);
+    };
+    let started = Instant::now();
+    let motion = tokio::time::timeout_at(deadline.into(), pending.wait())
+        .await
+        .map_err(|_| ServeError::DeadlineExceeded)?;
+    metrics::histogram!(m::MOTION_WAIT).record(started.elapsed().as_secs_f64());
+    let outcome = if motion.is_some() { "waited" } else { "failed" };
+    metrics::counter!(m::MOTION_WAITS, "outcome" => outcome).increment(1);
+    Ok(motion)
 }
 
 /// Runs one step; a step that fails leaves no session behind that it made.
@@ -165,7 +280,7 @@ async fn step_in_session(
     let session = app.sessions.get_or_create(&step.session_id)?;
     let _in_order = session.step_lock.lock().await;
     // Read the session; nothing is written back unless the step succeeds.
-    let (step_index, previous, last_predicted, correction) = {
+    let (step_index, previous, pending, last_predicted, correction) = {
         let mut state = session.state.lock().expect("not poisoned");
         let now = Instant::now();
         let mut correction = state.active_correction(now);
@@ -182,16 +297,17 @@ async fn step_in_session(
                 correction = state.active_correction(now);
             }
             let motion = Some(r.next_motion.clone()).filter(|m| !m.is_empty());
-            (r.step_index, motion.clone(), motion, correction)
+            (r.step_index, motion.clone(), None, motion, correction)
         } else if state.episode_id == step.episode_id {
             (
                 state.step_index,
                 state.next_motion.clone(),
+                state.pending_motion.clone(),
                 state.last_predicted.clone(),
                 correction,
             )
         } else {
-            (0, None, None, correction)
+            (0, None, None, None, correction)
         }
     };
     let mut rounds = Rounds {
@@ -201,6 +317,7 @@ async fn step_in_session(
         timings: StepTimings::default(),
     };
     let task = step.task.as_str();
+    let mut deferred = None;
     let (action_tokens, motion_used, predicted) = match step.mode {
         Mode::Flat => {
             let action = rounds.run(vec![rounds.flat(task)?]).await?.remove(0);
@@ -211,23 +328,23 @@ async fn step_in_session(
                 .motion_then_action(task, correction.as_deref())
                 .await?
         }
-        Mode::Async => match correction.clone().or(previous) {
+        Mode::Async => match &correction {
             Some(used) => {
-                let queries = vec![rounds.action(task, &used)?, rounds.motion(task)?];
+                let queries = vec![rounds.action(task, used)?, rounds.motion(task)?];
                 let mut out = rounds.run(queries).await?;
                 let predicted = rounds.text(&out[1])?;
-                (out.swap_remove(0), used, predicted)
+                (out.swap_remove(0), used.clone(), predicted)
             }
-            // t = 0: no previous motion, so the motion query runs first; the
-            // next motion is predicted alongside the action.
-            None => {
-                let first = rounds.run(vec![rounds.motion(task)?]).await?.remove(0);
-                let used = rounds.text(&first)?;
-                let queries = vec![rounds.action(task, &used)?, rounds.motion(task)?];
-                let mut out = rounds.run(queries).await?;
-                let predicted = rounds.text(&out[1])?;
-                (out.swap_remove(0), used, predicted)
-            }
+            None => match previous_motion(pending, previous, rounds.deadline).await? {
+                Some(used) => {
+                    let (action, motion) = rounds.action_first(task, &used).await?;
+                    deferred = Some(motion);
+                    (action, used, String::new())
+                }
+                // t = 0: no previous motion, so the motion query runs first;
+                // over the same frame it is also the next step's motion.
+                None => rounds.motion_then_action(task, None).await?,
+            },
         },
         Mode::FixedFrequency(period) => {
             match last_predicted.filter(|_| step_index % period as u64 != 0) {
@@ -273,6 +390,9 @@ async fn step_in_session(
         state.step_index = next_index;
         state.next_motion = Some(predicted.clone()).filter(|p| !p.is_empty());
         state.last_predicted = state.next_motion.clone();
+        state.pending_motion = deferred
+            .as_ref()
+            .map(|d: &DeferredMotion| d.pending.clone());
         if correction_active {
             if let Some(c) = state.correction.as_mut() {
                 if let Some(left) = c.steps_left.as_mut() {
@@ -291,7 +411,7 @@ async fn step_in_session(
             }
         })
     };
-    session.publish(SessionEvent {
+    let event = SessionEvent {
         session_id: step.session_id.clone(),
         episode_id: step.episode_id.clone(),
         step_index,
@@ -307,7 +427,13 @@ async fn step_in_session(
         },
         server_time_unix_us: unix_us(),
         snapshot: false,
-    });
+    };
+    match deferred {
+        Some(motion) => {
+            tokio::spawn(motion.complete(app.clone(), session.clone(), event));
+        }
+        None => session.publish(event),
+    }
     let mut timings = rounds.timings;
     timings.total_ms = started.elapsed().as_secs_f64() * 1e3;
     metrics::histogram!(m::STEP_DURATION, "mode" => step.mode.name())

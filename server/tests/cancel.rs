@@ -10,14 +10,14 @@ use rth_server::engine::{Engine, EngineConfig, FrameJob, QuerySpec};
 
 fn job(policy: &rth_models::Policy) -> FrameJob {
     let s = policy.config.architecture.image_size;
-    FrameJob {
-        pixels: Tensor::zeros((3, s, s), candle_core::DType::F32, &Device::Cpu).unwrap(),
-        queries: vec![QuerySpec {
+    FrameJob::new(
+        Tensor::zeros((3, s, s), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        vec![QuerySpec {
             kind: QueryKind::Motion,
             prompt: policy.motion_prompt("pick the red cube").unwrap(),
         }],
-        deadline: Instant::now() + Duration::from_secs(60),
-    }
+        Instant::now() + Duration::from_secs(60),
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -35,6 +35,7 @@ async fn a_job_whose_caller_has_gone_is_dropped_before_any_model_work() {
             max_wait: Duration::from_secs(2),
             queue_capacity: 8,
             max_queue_wait: Duration::from_secs(60),
+            motion_defer: Duration::from_millis(20),
             threads: 1,
         },
     )
@@ -43,6 +44,10 @@ async fn a_job_whose_caller_has_gone_is_dropped_before_any_model_work() {
     while !engine.is_ready() {
         assert!(Instant::now() < until, "the engine did not warm up");
         tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // Jobs closer together than the wait make an idle engine wait for more.
+    for _ in 0..2 {
+        engine.run(job(&policy)).await.unwrap();
     }
     let before = policy.model.stats();
     // The first poll submits the job; the timeout then drops the caller.

@@ -109,13 +109,27 @@ async fn grpc_step_stream_model_and_label() {
 async fn async_uses_the_previous_prediction_in_one_round_and_sync_takes_two() {
     let t = TestServer::start(|_| {}).await;
     let mut c = t.grpc().await;
+    let mut watch = c
+        .watch_session(pb::WatchSessionRequest {
+            session_id: "a".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(watch.message().await.unwrap().unwrap().snapshot);
     let first = c
         .step(step_req("a", pb::QueryingMode::Async))
         .await
         .unwrap()
         .into_inner();
-    // t = 0 has no previous motion: the motion query runs first.
+    // t = 0 has no previous motion: the motion query runs first, and over the
+    // same frame it is also the next step's motion.
     assert_eq!(first.timings.as_ref().unwrap().model_rounds, 2);
+    assert_eq!(first.motion_used, first.predicted_motion);
+    assert_eq!(
+        first.state.as_ref().unwrap().next_motion,
+        first.predicted_motion
+    );
     let mut previous = first.predicted_motion.clone();
     for _ in 0..3 {
         let r = c
@@ -125,9 +139,31 @@ async fn async_uses_the_previous_prediction_in_one_round_and_sync_takes_two() {
             .into_inner();
         assert_eq!(r.motion_used, previous);
         assert_eq!(r.timings.as_ref().unwrap().model_rounds, 1);
-        assert_eq!(r.state.as_ref().unwrap().next_motion, r.predicted_motion);
-        previous = r.predicted_motion;
+        assert!(
+            r.predicted_motion.is_empty() && r.state.as_ref().unwrap().next_motion.is_empty(),
+            "answered once the action is decoded; the next motion follows"
+        );
+        let event = loop {
+            let e = watch.message().await.unwrap().unwrap();
+            if e.step_index == r.step_index {
+                break e;
+            }
+        };
+        assert_eq!(event.motion_used, r.motion_used);
+        assert!(!event.predicted_motion.is_empty(), "{event:?}");
+        previous = event.predicted_motion;
     }
+    let info = c
+        .get_session(pb::GetSessionRequest {
+            session_id: "a".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        info.next_motion, previous,
+        "written to the session once decoded"
+    );
     let s = c
         .step(step_req("b", pb::QueryingMode::Sync))
         .await
@@ -267,7 +303,12 @@ async fn corrections_steer_expire_and_are_recorded_with_their_frames() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_sessions_share_batches() {
-    let t = TestServer::start(|cfg| cfg.max_wait_ms = 30).await;
+    let t = TestServer::start(|cfg| {
+        cfg.max_wait_ms = 30;
+        // Batching is the point here, not admission (a debug build is slow).
+        cfg.max_queue_wait_ms = 30_000;
+    })
+    .await;
     let c = t.grpc().await;
     let mut tasks = vec![];
     for i in 0..8 {

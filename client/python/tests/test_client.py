@@ -14,6 +14,9 @@ def test_an_episode_runs_end_to_end_with_well_formed_actions(server):
     assert [d.name for d in info.action_space] == ACTION_NAMES
     env = TabletopEnv(image_size=info.image_size)
     frame = env.reset("pick the red cube", seed=0)
+    watch = server.watch("py-episode")
+    events = iter(watch)
+    assert next(events).snapshot
     previous = None
     for t in range(6):
         r = server.step(frame, "pick the red cube", session_id="py-episode", episode_id="e0")
@@ -22,8 +25,13 @@ def test_an_episode_runs_end_to_end_with_well_formed_actions(server):
         assert all(0 <= b < 256 for b in r.action_tokens)
         if previous is not None:
             assert r.motion_used == previous, "async: the motion used is the one predicted a step before"
-        previous = r.predicted_motion
+            assert r.predicted_motion == "", "answered once the action is decoded; the motion follows"
+        # The step's watch event carries its predicted motion once decoded.
+        event = next(e for e in events if e.step_index == t)
+        assert event.motion_used == r.motion_used and event.predicted_motion
+        previous = event.predicted_motion
         frame = env.step(r.action)
+    watch.cancel()
     env.close()
 
 
@@ -113,8 +121,13 @@ def test_a_session_continues_on_another_replica_from_the_state_the_client_kept(s
     env = TabletopEnv()
     frame = env.reset("pick the red cube", 0)
     task = "pick the red cube"
-    first = [server.step(frame, task, session_id="moving", episode_id="e1") for _ in range(3)]
+    first = [server.step(frame, task, session_id="moving", episode_id="e1") for _ in range(2)]
+    # An async reply comes before its next motion is decoded, so its state
+    # carries none; a sync step's carries the motion it predicted.
+    assert first[-1].predicted_motion == "" and server.states["moving"].next_motion == ""
+    first.append(server.step(frame, task, session_id="moving", episode_id="e1", mode="sync"))
     assert server.states["moving"].step_index == 3
+    assert server.states["moving"].next_motion == first[-1].predicted_motion != ""
     with running_server(tmp_path) as other:
         other.states = dict(server.states)  # what a load balancer switch looks like to the client
         moved = other.step(frame, task, session_id="moving", episode_id="e1")
