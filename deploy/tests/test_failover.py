@@ -104,9 +104,12 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
                 hello = ws.recv(timeout=10)
                 assert isinstance(hello, bytes) and (0x80 <= hello[0] <= 0x8F or hello[0] == 0xDE)
 
-            for _ in range(3):
-                for s in SESSIONS:
-                    robot.step(frame, TASK, session_id=s, episode_id="e1")
+            for round_ in range(3):
+                for i, s in enumerate(SESSIONS):
+                    # A sync step's reply carries the motion it predicted; an async
+                    # one's comes before its next motion is decoded and carries none.
+                    mode = "sync" if round_ == 2 and i % 2 == 0 else "async"
+                    robot.step(frame, TASK, session_id=s, episode_id="e1", mode=mode)
             homes = {s: where(replicas, s) for s in SESSIONS}
             assert all(len(h) == 1 for h in homes.values()), f"each session lives on one replica: {homes}"
             assert {h[0] for h in homes.values()} == {0, 1}, f"the hash spreads sessions over both replicas: {homes}"
@@ -136,9 +139,14 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
                 start = 4 if s == corrected else 3
                 assert [r.step_index for r in after[s]] == [start, start + 1, start + 2], f"{s}: the step index continues"
                 assert where(replicas, s) == [1], f"{s} is served by the survivor"
-            for s in moved:
-                if s != corrected:
-                    assert after[s][0].motion_used == last_motion[s], f"{s}: the motion predicted before the kill is used"
+            carried = [s for s in moved if s != corrected and last_motion[s]]
+            replanned = [s for s in moved if s != corrected and not last_motion[s]]
+            assert carried and replanned, f"both kinds of state moved: {last_motion}"
+            for s in carried:
+                assert after[s][0].motion_used == last_motion[s], f"{s}: the motion predicted before the kill is used"
+            for s in replanned:
+                assert after[s][0].timings["model_rounds"] == 2, f"{s}: no motion carried, so the survivor predicts it first"
+                assert after[s][0].motion_used == after[s][0].predicted_motion != ""
             assert all(r.correction_active and r.motion_used == CORRECTION for r in after[corrected]), "the correction moved with its session"
             assert robot.states[corrected].correction.steps_left == 10 - 4
         finally:

@@ -243,8 +243,10 @@ async fn previous_motion(
     deadline: Instant,
 ) -> Result<Option<String>, ServeError> {
     let Some(pending) = pending else {
-        metrics::counter!(m::MOTION_WAITS, "outcome" => "ready").increment(1);
-        metrics::histogram!(m::MOTION_WAIT).record(0.0);
+        if ready.is_some() {
+            metrics::counter!(m::MOTION_WAITS, "outcome" => "ready").increment(1);
+            metrics::histogram!(m::MOTION_WAIT).record(0.0);
+        }
         return Ok(ready);
     };
     let started = Instant::now();
