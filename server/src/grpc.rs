@@ -3,7 +3,7 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use rth_proto::v1 as pb;
 use rth_proto::v1::policy_server::Policy;
@@ -210,10 +210,11 @@ impl GrpcService {
     ) -> Result<pb::StepResponse, ServeError> {
         let span =
             tracing::info_span!("step", session = %req.session_id, step = tracing::field::Empty);
+        let received = Instant::now();
         async move {
             check_deadline(app, deadline)?;
             let valid = validate_step(&app.policy, raw_step(req)?).await?;
-            let outcome = run_step(app, valid, deadline).await?;
+            let outcome = run_step(app, valid, received, deadline).await?;
             tracing::Span::current().record("step", outcome.step_index);
             tracing::debug!(motion = %outcome.motion_used, "step done");
             Ok(step_response(outcome))

@@ -4,7 +4,7 @@
 
 use std::convert::Infallible;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{DefaultBodyLimit, FromRef, FromRequest, Multipart, Path, Request, State};
@@ -410,12 +410,13 @@ async fn step(
     request: Request,
 ) -> Result<Response, ServeError> {
     let span = tracing::info_span!("step", session = %id, step = tracing::field::Empty);
+    let received = Instant::now();
     async move {
         let deadline = deadline(request.headers(), s.app.default_deadline)?;
         check_deadline(&s.app, deadline)?;
         let raw = step_from_request(id, request).await?;
         let valid = validate_step(&s.app.policy, raw).await?;
-        let outcome = run_step(&s.app, valid, deadline).await?;
+        let outcome = run_step(&s.app, valid, received, deadline).await?;
         tracing::Span::current().record("step", outcome.step_index);
         tracing::debug!(motion = %outcome.motion_used, "step done");
         Ok(Json(outcome).into_response())

@@ -1,5 +1,5 @@
 //! Every metric the server exports, declared once with its description and
-//! buckets (1 ms to 2 s, for control loops).
+//! buckets (latencies from 0.5 ms to 2 s in steps of 8 %, for control loops).
 
 use std::sync::OnceLock;
 
@@ -29,9 +29,20 @@ pub const ACCEPT_ERRORS: &str = "rth_accept_errors_total";
 pub const MOTION_WAIT: &str = "rth_motion_wait_seconds";
 pub const MOTION_WAITS: &str = "rth_motion_waits_total";
 
-const LATENCY_BUCKETS: &[f64] = &[
-    0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0,
-];
+/// Bounds grow by this factor: a quantile Prometheus interpolates within a
+/// bucket is then off by less than this share of its value.
+const LATENCY_BUCKET_GROWTH: f64 = 1.08;
+
+/// 0.5 ms to past 2 s, each bound `LATENCY_BUCKET_GROWTH` times the last.
+fn latency_buckets() -> Vec<f64> {
+    let mut bounds = vec![0.0005];
+    while *bounds.last().expect("non-empty") < 2.0 {
+        let next = bounds.last().expect("non-empty") * LATENCY_BUCKET_GROWTH;
+        // Six significant digits keep the `le` labels readable.
+        bounds.push(format!("{next:.6}").parse().expect("a number"));
+    }
+    bounds
+}
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
 
 /// Installs the process-wide Prometheus recorder once and returns its handle.
@@ -40,7 +51,7 @@ pub fn install() -> PrometheusHandle {
     HANDLE
         .get_or_init(|| {
             let handle = PrometheusBuilder::new()
-                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &latency_buckets())
                 .expect("buckets are non-empty")
                 .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
                 .expect("buckets are non-empty")
@@ -171,4 +182,18 @@ fn describe() {
         Unit::Count,
         "Failed accepts (such as running out of file descriptors), by listener; each backs off"
     );
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn latency_buckets_span_control_loops_in_small_steps() {
+        let b = super::latency_buckets();
+        assert!(b[0] <= 0.001 && *b.last().unwrap() >= 2.0, "{b:?}");
+        assert!(
+            b.windows(2).all(|w| w[1] > w[0] && w[1] / w[0] <= 1.081),
+            "{b:?}"
+        );
+        assert!(b.len() < 120, "{} buckets", b.len());
+    }
 }

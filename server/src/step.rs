@@ -259,14 +259,17 @@ async fn previous_motion(
     Ok(motion)
 }
 
-/// Runs one step; a step that fails leaves no session behind that it made.
+/// Runs one step whose request arrived at `received` (its deadline and its
+/// recorded duration count from then, validation included); a step that
+/// fails leaves no session behind that it made.
 pub async fn run_step(
     app: &Arc<AppState>,
     step: ValidStep,
+    received: Instant,
     deadline: Duration,
 ) -> Result<StepOutcome, ServeError> {
     let session_id = step.session_id.clone();
-    let outcome = step_in_session(app, step, deadline).await;
+    let outcome = step_in_session(app, step, received, deadline).await;
     if outcome.is_err() {
         app.sessions.remove_if_unused(&session_id);
     }
@@ -276,9 +279,9 @@ pub async fn run_step(
 async fn step_in_session(
     app: &Arc<AppState>,
     step: ValidStep,
+    started: Instant,
     deadline: Duration,
 ) -> Result<StepOutcome, ServeError> {
-    let started = Instant::now();
     let session = app.sessions.get_or_create(&step.session_id)?;
     let _in_order = session.step_lock.lock().await;
     // Read the session; nothing is written back unless the step succeeds.

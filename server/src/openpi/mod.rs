@@ -123,6 +123,7 @@ fn reply(outcome: &StepOutcome) -> Value {
 }
 
 async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, ServeError> {
+    let received = std::time::Instant::now();
     let Observation {
         prompt,
         frame,
@@ -141,7 +142,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
     };
     check_deadline(&s.app, s.app.default_deadline)?;
     let valid = validate_step(&s.app.policy, raw).await?;
-    let outcome = run_step(&s.app, valid, s.app.default_deadline).await?;
+    let outcome = run_step(&s.app, valid, received, s.app.default_deadline).await?;
     Ok(reply(&outcome))
 }
 
