@@ -2,7 +2,9 @@
 //! time. A session keeps its step index, the motion predicted for its next
 //! step, its operator correction, and a broadcast of its steps for watchers.
 //! Steps of one session run one at a time; a step that arrives while the
-//! previous one (and so its motion query) is still running waits for it.
+//! previous one is still running waits for it, and an async step whose
+//! previous step's next motion is still decoding (see `PendingMotion`) waits
+//! for that motion.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
