@@ -3,10 +3,13 @@
 //! Times, on the committed checkpoint, the three model calls (encode, prefill,
 //! decode) at batch 1, 4, 16 and 64, and one robot step for N robots in each
 //! querying mode: flat (action query only), sync (motion round, then action
-//! round), async (both queries over one shared image state, in one batch),
-//! async without sharing the image state, and async served one robot at a
-//! time. Prints one table with medians, per-item times, achieved GFLOP/s
-//! (matmul FLOPs counted from the architecture) and each step's ratio to flat.
+//! round), async (both queries over one shared image state, in one batch; and
+//! action first, the next-step motions after, as the server runs it when not
+//! saturated), async without sharing the image state, and async served one
+//! robot at a time; the modes interleaved round-robin (each round runs every
+//! mode once; medians over rounds). Prints one table with medians, per-item
+//! times, achieved GFLOP/s (matmul FLOPs counted from the architecture) and
+//! each step's ratio to flat.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -77,47 +80,20 @@ fn step(policy: &Policy, frames: &[Tensor], mode: StepMode) {
     policy.step(&inputs, mode).unwrap();
 }
 
-/// An async step driven the way the server drives it: both queries of each
-/// robot prefilled together and decoded in one continuous batch. Returns the
-/// time until every action is ready (what the robot waits for) and until the
-/// motion queries for the next step have finished too.
-fn async_step_latency(policy: &Policy, frames: &[Tensor]) -> [Duration; 2] {
-    let start = Instant::now();
-    let images = policy.encode_pixels(frames).unwrap();
-    let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
-    let motion = policy.motion_prompt(TASK).unwrap();
-    let items: Vec<PrefillItem> = images
-        .iter()
-        .flat_map(|image| {
-            [
-                PrefillItem {
-                    image,
-                    prompt: &action,
-                },
-                PrefillItem {
-                    image,
-                    prompt: &motion,
-                },
-            ]
-        })
-        .collect();
+/// Queries over shared image states, decoded in one continuous batch; the
+/// time from `start` until every action has finished.
+fn decode_all(
+    policy: &Policy,
+    items: &[PrefillItem],
+    kinds: &[QueryKind],
+    start: Instant,
+) -> Duration {
     let mut batch = GreedyBatch::new(&policy.model, false);
-    for (i, q) in policy
-        .model
-        .prefill(&items)
-        .unwrap()
-        .into_iter()
-        .enumerate()
-    {
-        let kind = if i % 2 == 0 {
-            QueryKind::Action
-        } else {
-            QueryKind::Motion
-        };
+    for (q, &kind) in policy.model.prefill(items).unwrap().into_iter().zip(kinds) {
         batch.join(kind, kind, Arc::new(q)).unwrap();
     }
-    let mut actions_left = frames.len();
-    let mut action_ready = Duration::ZERO;
+    let mut actions_left = kinds.iter().filter(|&&k| k == QueryKind::Action).count();
+    let mut action_ready = start.elapsed();
     while !batch.is_empty() {
         for done in batch.step(&policy.model, &policy.constraints).unwrap() {
             if done.tag == QueryKind::Action {
@@ -128,7 +104,58 @@ fn async_step_latency(policy: &Policy, frames: &[Tensor]) -> [Duration; 2] {
             }
         }
     }
-    [action_ready, start.elapsed()]
+    action_ready
+}
+
+/// An async step: the action query with the previous motion and the motion
+/// query for the next step, over one shared image state per robot. Either
+/// both decoded in one batch (`action_first` false) or, as the server does
+/// when it is not saturated, the actions first and the motions after. Returns
+/// the time until every action is ready (what the robot waits for) and until
+/// the next-step motions have finished too.
+fn async_step_latency(policy: &Policy, frames: &[Tensor], action_first: bool) -> [Duration; 2] {
+    let start = Instant::now();
+    let images = policy.encode_pixels(frames).unwrap();
+    let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
+    let motion = policy.motion_prompt(TASK).unwrap();
+    fn over<'a>(images: &'a [Arc<ImageState>], prompt: &'a [u32]) -> Vec<PrefillItem<'a>> {
+        images
+            .iter()
+            .map(|image| PrefillItem { image, prompt })
+            .collect()
+    }
+    let n = frames.len();
+    if action_first {
+        let ready = decode_all(
+            policy,
+            &over(&images, &action),
+            &vec![QueryKind::Action; n],
+            start,
+        );
+        decode_all(
+            policy,
+            &over(&images, &motion),
+            &vec![QueryKind::Motion; n],
+            start,
+        );
+        return [ready, start.elapsed()];
+    }
+    let items: Vec<PrefillItem> = over(&images, &action)
+        .into_iter()
+        .chain(over(&images, &motion))
+        .collect();
+    let kinds: Vec<QueryKind> = [QueryKind::Action, QueryKind::Motion]
+        .iter()
+        .flat_map(|&k| std::iter::repeat_n(k, n))
+        .collect();
+    let ready = decode_all(policy, &items, &kinds, start);
+    [ready, start.elapsed()]
+}
+
+fn timed(f: impl FnOnce()) -> Duration {
+    let t = Instant::now();
+    f();
+    t.elapsed()
 }
 
 /// Async without sharing: each query encodes its own copy of the frame.
@@ -232,8 +259,41 @@ fn main() {
 
             for &n in BATCHES.iter().filter(|_| only.as_deref() != Some("ops")) {
                 let frames = pixels(&policy, n);
-                let flat = median(|| step(&policy, &frames, StepMode::Flat));
-                let mut push = |what: &str, time: Duration| {
+                // Interleaved round-robin: every round runs each mode once, so
+                // no ratio is taken across a drift of the machine's speed.
+                let [flat, sync, ready, total, first_ready, first_total, unshared, serial] =
+                    medians(|| {
+                        let flat = timed(|| step(&policy, &frames, StepMode::Flat));
+                        let sync = timed(|| step(&policy, &frames, StepMode::Sync));
+                        let [ready, total] = async_step_latency(&policy, &frames, false);
+                        let [first_ready, first_total] = async_step_latency(&policy, &frames, true);
+                        let unshared = timed(|| async_unshared(&policy, &frames));
+                        let serial = timed(|| {
+                            for f in &frames {
+                                step(&policy, std::slice::from_ref(f), StepMode::Async);
+                            }
+                        });
+                        [
+                            flat,
+                            sync,
+                            ready,
+                            total,
+                            first_ready,
+                            first_total,
+                            unshared,
+                            serial,
+                        ]
+                    });
+                for (what, time) in [
+                    ("step: flat", flat),
+                    ("step: sync (2 rounds)", sync),
+                    ("step: async, action ready", ready),
+                    ("step: async, next motion ready", total),
+                    ("step: async action first, action", first_ready),
+                    ("step: async action first, motion", first_total),
+                    ("step: async, image not shared", unshared),
+                    ("step: async, one robot at a time", serial),
+                ] {
                     rows.push(Row {
                         threads,
                         what: what.into(),
@@ -241,28 +301,8 @@ fn main() {
                         time,
                         flops: None,
                         vs_flat: Some(time.as_secs_f64() / flat.as_secs_f64()),
-                    })
-                };
-                push("step: flat", flat);
-                push(
-                    "step: sync (2 rounds)",
-                    median(|| step(&policy, &frames, StepMode::Sync)),
-                );
-                let [ready, total] = medians(|| async_step_latency(&policy, &frames));
-                push("step: async, action ready", ready);
-                push("step: async, next motion ready", total);
-                push(
-                    "step: async, image not shared",
-                    median(|| async_unshared(&policy, &frames)),
-                );
-                push(
-                    "step: async, one robot at a time",
-                    median(|| {
-                        for f in &frames {
-                            step(&policy, std::slice::from_ref(f), StepMode::Async);
-                        }
-                    }),
-                );
+                    });
+                }
             }
         });
     }

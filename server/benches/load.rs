@@ -10,6 +10,7 @@
 //! p50/p99) with each mode's p50 over flat's taken within a round. The paced
 //! rows also give the share of async steps whose next motion was ready when
 //! the step arrived (from `rth_motion_waits_total`, where the server has it).
+//! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`.
 
 use std::time::{Duration, Instant};
 
@@ -168,6 +169,16 @@ async fn main() {
         10,
         Arrivals::Paced(PACED_PERIOD),
     ));
+    // `cargo bench --bench load -- 10hz` runs the scenarios whose label has "10hz".
+    let only: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .map(|a| a.to_lowercase())
+        .collect();
+    scenarios.retain(|(label, ..)| {
+        let label = label.to_lowercase().replace(' ', "");
+        only.is_empty() || only.iter().any(|o| label.contains(o))
+    });
     let mut rows = Vec::new();
     for (label, n, steps, arrivals) in scenarios {
         let mut runs: Vec<Row> = MODES
