@@ -4,7 +4,7 @@
 //! named in the table's title with whether it is trained; 1 model thread) and
 //! drives it over real gRPC with N concurrent synthetic sessions, closed loop
 //! (N = 1, 4, 16, 64: each session steps again as soon as it has its reply),
-//! and with 16 sessions paced at 10 Hz (real arrivals). The machine's speed
+//! and with 8 and 16 sessions paced at 10 Hz (real arrivals). The machine's speed
 //! drifts, so the modes are measured interleaved: every round runs each mode
 //! once, and the table gives medians over rounds (steps/s, client-side
 //! p50/p99) with each mode's p50 over flat's taken within a round. The paced
@@ -19,7 +19,7 @@ use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
 
 const CLOSED_LOOP: [usize; 4] = [1, 4, 16, 64];
-const PACED_ROBOTS: usize = 16;
+const PACED_ROBOTS: [usize; 2] = [8, 16];
 const PACED_PERIOD: Duration = Duration::from_millis(100);
 const ROUNDS: usize = 5;
 const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
@@ -163,12 +163,14 @@ async fn main() {
             (format!("{n} closed loop"), n, steps, Arrivals::ClosedLoop)
         })
         .collect();
-    scenarios.push((
-        format!("{PACED_ROBOTS} at 10 Hz"),
-        PACED_ROBOTS,
-        10,
-        Arrivals::Paced(PACED_PERIOD),
-    ));
+    for n in PACED_ROBOTS {
+        scenarios.push((
+            format!("{n} at 10 Hz"),
+            n,
+            10,
+            Arrivals::Paced(PACED_PERIOD),
+        ));
+    }
     // `cargo bench --bench load -- 10hz` runs the scenarios whose label has "10hz".
     let only: Vec<String> = std::env::args()
         .skip(1)

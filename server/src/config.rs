@@ -21,8 +21,9 @@ pub struct ServerConfig {
     /// Model threads (RAYON_NUM_THREADS is set to this).
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = 1)]
     pub threads: usize,
-    /// Most live queries decoded together.
-    #[arg(long, env = "RTH_MAX_BATCH", default_value_t = 64)]
+    /// Most live queries decoded together (an async robot can have two live:
+    /// its action and its previous step's next-step motion).
+    #[arg(long, env = "RTH_MAX_BATCH", default_value_t = 128)]
     pub max_batch: usize,
     /// Longest an idle model waits for a batch to form, in milliseconds; it
     /// waits only while steps have lately been arriving closer together than
