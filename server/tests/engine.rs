@@ -44,6 +44,23 @@ fn job(policy: &Policy) -> FrameJob {
     FrameJob::new(pixels(policy), vec![motion_query(policy)], in_a_minute())
 }
 
+/// An async step's job: its action query, and its next-step motion answered
+/// on the returned channel.
+fn async_step(policy: &Policy) -> (FrameJob, oneshot::Receiver<Result<Vec<u32>, ServeError>>) {
+    let (reply, motion) = oneshot::channel();
+    let mut step = FrameJob::new(
+        pixels(policy),
+        vec![action_query(policy, "move arm forward")],
+        in_a_minute(),
+    );
+    step.next_motion = Some(NextMotion {
+        prompt: motion_query(policy).prompt,
+        wanted: Arc::new(AtomicBool::new(false)),
+        reply,
+    });
+    (step, motion)
+}
+
 async fn start(max_wait: Duration) -> (Arc<Policy>, Engine) {
     let policy = Arc::new(
         rth_models::load_policy_dir(rth_models::UNTRAINED_CHECKPOINT_DIR.as_ref(), &Device::Cpu)
@@ -145,17 +162,7 @@ async fn a_motion_first_step_encodes_its_frame_once() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_next_motion_comes_after_the_action_over_the_same_encoding() {
     let (policy, engine) = start(Duration::ZERO).await;
-    let (reply, motion) = oneshot::channel();
-    let mut step = FrameJob::new(
-        pixels(&policy),
-        vec![action_query(&policy, "move arm forward")],
-        in_a_minute(),
-    );
-    step.next_motion = Some(NextMotion {
-        prompt: motion_query(&policy).prompt,
-        wanted: Arc::new(AtomicBool::new(false)),
-        reply,
-    });
+    let (step, motion) = async_step(&policy);
     let before = policy.model.stats();
     let answered = engine.run(step).await.unwrap();
     assert_eq!(answered.tokens.len(), 1, "the step's reply is its action");
@@ -168,18 +175,8 @@ async fn the_next_motion_comes_after_the_action_over_the_same_encoding() {
     assert_eq!(motion, alone.tokens[0]);
 
     // A next motion nobody waits for any more is never decoded.
-    let (reply, gone) = oneshot::channel();
+    let (step, gone) = async_step(&policy);
     drop(gone);
-    let mut step = FrameJob::new(
-        pixels(&policy),
-        vec![action_query(&policy, "move arm forward")],
-        in_a_minute(),
-    );
-    step.next_motion = Some(NextMotion {
-        prompt: motion_query(&policy).prompt,
-        wanted: Arc::new(AtomicBool::new(false)),
-        reply,
-    });
     let before = policy.model.stats();
     engine.run(step).await.unwrap();
     // Let the model thread look at its deferred motions once more.
