@@ -358,5 +358,31 @@ fn main() {
             asynchronous / 1e6,
             asynchronous / flat
         );
+        print_ceiling(&rows, flat);
+    }
+}
+
+/// Flat steps/s at 16 robots against the machine's ceiling: the fastest
+/// GFLOP/s any model call reached in this run over one flat step's FLOPs.
+fn print_ceiling(rows: &[Row], flat_flops: f64) {
+    for threads in [1, 2] {
+        let peak = rows
+            .iter()
+            .filter(|r| r.threads == threads)
+            .filter_map(|r| Some(r.flops? / r.time.as_secs_f64()))
+            .fold(0.0, f64::max);
+        let flat16 = rows
+            .iter()
+            .find(|r| r.threads == threads && r.batch == 16 && r.what == "step: flat");
+        if let (Some(flat16), true) = (flat16, peak > 0.0) {
+            let steps_per_s = 16.0 / flat16.time.as_secs_f64();
+            let ceiling = peak / flat_flops;
+            println!(
+                "{threads} thread(s): flat at 16 robots {steps_per_s:.0} steps/s; ceiling {ceiling:.0} steps/s (peak {:.1} GFLOP/s of this run / {:.1} MFLOP a step): {:.2} of it",
+                peak / 1e9,
+                flat_flops / 1e6,
+                steps_per_s / ceiling
+            );
+        }
     }
 }

@@ -7,13 +7,18 @@
 //! and with 8 and 16 sessions paced at 10 Hz (real arrivals). The machine's speed
 //! drifts, so the modes are measured interleaved: every round runs each mode
 //! once, and the table gives medians over rounds (steps/s, client-side
-//! p50/p99) with each mode's p50 over flat's taken within a round. The paced
-//! rows also give the share of async steps whose next motion was ready when
-//! the step arrived (from `rth_motion_waits_total`, where the server has it).
+//! p50/p99) with each mode's p50 over flat's taken within a round. Async rows
+//! also give the share of steps whose previous motion was ready when the step
+//! arrived (from `rth_motion_waits_total`, where the server has it).
+//! At one closed-loop robot each round also times a flat step on the model
+//! alone (same checkpoint, same thread count) for the end-to-end over
+//! model-only ratio.
 //! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`.
 
 use std::time::{Duration, Instant};
 
+use candle_core::{Device, Tensor};
+use rth_models::{Policy, StepInput, StepMode};
 use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
@@ -113,6 +118,24 @@ async fn drive(
     }
 }
 
+/// One flat step of one robot on the model alone (encode, prefill, decode; no
+/// frame decoding, no network), on a pool of `threads` like the server's.
+fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool) -> f64 {
+    let s = policy.config.architecture.image_size;
+    let pixels = Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu).unwrap();
+    pool.install(|| {
+        let t = Instant::now();
+        let images = policy.encode_pixels(&[pixels]).unwrap();
+        let input = StepInput {
+            image: &images[0],
+            task: "pick the red cube",
+            previous_motion: None,
+        };
+        policy.step(&[input], StepMode::Flat).unwrap();
+        t.elapsed().as_secs_f64() * 1e3
+    })
+}
+
 /// `rth_motion_waits_total` by outcome, when the server exports it.
 async fn motion_waits(metrics_url: &str) -> Option<(f64, f64)> {
     let text = reqwest::get(metrics_url).await.ok()?.text().await.ok()?;
@@ -181,6 +204,12 @@ async fn main() {
         let label = label.to_lowercase().replace(' ', "");
         only.is_empty() || only.iter().any(|o| label.contains(o))
     });
+    // The model alone, for the end-to-end over model-only ratio at one robot.
+    let policy =
+        rth_models::load_policy(&rth_server::embedded::default_checkpoint(), &Device::Cpu).unwrap();
+    let pool = rth_models::threads::model_thread_pool(cfg.threads).unwrap();
+    model_only_flat_step(&policy, &pool);
+    let mut end_to_end = Vec::new();
     let mut rows = Vec::new();
     for (label, n, steps, arrivals) in scenarios {
         let mut runs: Vec<Row> = MODES
@@ -214,6 +243,13 @@ async fn main() {
                 }
                 if *name == "flat" {
                     flat_p50 = run.p50_ms;
+                    if n == 1 && matches!(arrivals, Arrivals::ClosedLoop) {
+                        let mut model: Vec<f64> = (0..steps)
+                            .map(|_| model_only_flat_step(&policy, &pool))
+                            .collect();
+                        model.sort_by(|a, b| a.total_cmp(b));
+                        end_to_end.push((run.p50_ms, percentile(&model, 0.5)));
+                    }
                 }
                 let row = &mut runs[i];
                 row.steps += n * steps;
@@ -224,7 +260,7 @@ async fn main() {
                 row.vs_flat.push(run.p50_ms / flat_p50);
             }
         }
-        if matches!(arrivals, Arrivals::Paced(_)) && ready.0 + ready.1 > 0.0 {
+        if ready.0 + ready.1 > 0.0 {
             runs[1].motion_ready = Some(ready.0 / (ready.0 + ready.1));
         }
         rows.extend(runs);
@@ -254,6 +290,14 @@ async fn main() {
             median(r.vs_flat),
             r.motion_ready
                 .map_or("-".to_string(), |s| format!("{:.1} %", s * 100.0)),
+        );
+    }
+    if !end_to_end.is_empty() {
+        println!(
+            "1 robot, flat: server p50 {:.2} ms over gRPC, model alone {:.2} ms, in the same rounds: end-to-end / model-only {:.2}",
+            median(end_to_end.iter().map(|p| p.0).collect()),
+            median(end_to_end.iter().map(|p| p.1).collect()),
+            median(end_to_end.iter().map(|(e, m)| e / m).collect()),
         );
     }
 }
