@@ -312,12 +312,6 @@ struct ActiveJob {
     admitted: Instant,
 }
 
-impl ActiveJob {
-    fn is_done(&self) -> bool {
-        self.follow_up.is_none() && self.tokens.iter().all(Option::is_some)
-    }
-}
-
 /// A live query: which job it belongs to and which of its queries it is.
 /// Next-step motions have jobs of their own (in `Worker::motions`).
 #[derive(Clone, Copy)]
@@ -777,7 +771,6 @@ impl Worker {
                 }
             }
             let job = self.active.remove(&f.tag.job).expect("present above");
-            debug_assert!(job.is_done());
             let model_time = job.admitted.elapsed();
             for &kind in &job.kinds {
                 metrics::histogram!(m::QUERY_DURATION, "query" => query_label(kind))

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use candle_core::Tensor;
 use rth_models::corrections::{CorrectionMeta, CorrectionRecord};
 use rth_models::decoding::QueryKind;
+use rth_models::Policy;
 use serde::Serialize;
 
 use crate::app::AppState;
@@ -62,7 +63,22 @@ pub fn unix_us() -> u64 {
         .map_or(0, |d| d.as_micros() as u64)
 }
 
-/// Runs queries over one frame in one model round.
+fn action_query(policy: &Policy, task: &str, motion: &str) -> Result<QuerySpec, ServeError> {
+    Ok(QuerySpec {
+        kind: QueryKind::Action,
+        prompt: policy
+            .action_prompt(task, motion)
+            .map_err(|e| ServeError::from_model("task", e))?,
+    })
+}
+
+fn motion_text(policy: &Policy, tokens: &[u32]) -> Result<String, ServeError> {
+    policy
+        .motion_text(tokens)
+        .map_err(|e| ServeError::Internal(e.to_string()))
+}
+
+/// Runs a step's engine jobs over its frame and adds up their timings.
 struct Rounds<'a> {
     app: &'a AppState,
     pixels: &'a Tensor,
@@ -106,14 +122,7 @@ impl Rounds<'_> {
     }
 
     fn action(&self, task: &str, motion: &str) -> Result<QuerySpec, ServeError> {
-        Ok(QuerySpec {
-            kind: QueryKind::Action,
-            prompt: self
-                .app
-                .policy
-                .action_prompt(task, motion)
-                .map_err(|e| ServeError::from_model("task", e))?,
-        })
+        action_query(&self.app.policy, task, motion)
     }
 
     fn flat(&self, task: &str) -> Result<QuerySpec, ServeError> {
@@ -128,10 +137,7 @@ impl Rounds<'_> {
     }
 
     fn text(&self, tokens: &[u32]) -> Result<String, ServeError> {
-        self.app
-            .policy
-            .motion_text(tokens)
-            .map_err(|e| ServeError::Internal(e.to_string()))
+        motion_text(&self.app.policy, tokens)
     }
 
     /// The motion query, and the action query with `correction` or, without
@@ -150,16 +156,8 @@ impl Rounds<'_> {
         let policy = self.app.policy.clone();
         let task_text = task.to_string();
         let action_for: FollowUp = Box::new(move |tokens| {
-            let motion = policy
-                .motion_text(&tokens[0])
-                .map_err(|e| ServeError::Internal(e.to_string()))?;
-            let prompt = policy
-                .action_prompt(&task_text, &motion)
-                .map_err(|e| ServeError::from_model("task", e))?;
-            Ok(vec![QuerySpec {
-                kind: QueryKind::Action,
-                prompt,
-            }])
+            let motion = motion_text(&policy, &tokens[0])?;
+            Ok(vec![action_query(&policy, &task_text, &motion)?])
         });
         let mut out = self
             .run_job(vec![self.motion(task)?], Some(action_for), None)
