@@ -35,6 +35,9 @@ pub struct StepArgs {
     /// State to continue from; `None` sends the client's last known state of
     /// the session (see [`Client`]).
     pub resume: Option<pb::AsyncState>,
+    /// The robot state when the frame was taken, in the model's
+    /// `state_names` order (`GetModel`); empty sends none.
+    pub state: Vec<f32>,
 }
 
 impl StepArgs {
@@ -48,6 +51,7 @@ impl StepArgs {
             period: 0,
             deadline: None,
             resume: None,
+            state: vec![],
         }
     }
 
@@ -65,6 +69,7 @@ impl StepArgs {
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_micros() as u64),
             resume: self.resume,
+            state: self.state,
         }
     }
 }
@@ -256,6 +261,7 @@ impl Client {
     pub async fn query_motions(
         &mut self,
         frame: Vec<u8>,
+        state: Vec<f32>,
         task: &str,
         top_k: u32,
     ) -> Result<Vec<pb::RankedMotion>, Status> {
@@ -266,6 +272,7 @@ impl Client {
             task: task.into(),
             top_k,
             beam_width: 0,
+            state,
         });
         Ok(self.inner.query_motions(r).await?.into_inner().motions)
     }

@@ -30,6 +30,10 @@ enum Command {
         task: String,
         #[arg(long)]
         image: PathBuf,
+        /// The robot state, comma-separated, for a model that reads one
+        /// (`rth-cli model` lists its state_names).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        state: Vec<f32>,
         /// async, sync, fixed_frequency or flat.
         #[arg(long, default_value = "async")]
         mode: String,
@@ -79,6 +83,9 @@ enum Command {
         task: String,
         #[arg(long)]
         image: PathBuf,
+        /// The robot state, comma-separated, as for `step`.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        state: Vec<f32>,
         #[arg(long, default_value_t = 5)]
         top_k: u32,
     },
@@ -135,10 +142,12 @@ async fn main() -> Result<()> {
             session,
             task,
             image,
+            state,
             mode: m,
             period,
         } => {
             let mut args = StepArgs::new(&session, &task, read(&image)?);
+            args.state = state;
             args.mode = mode(&m)?;
             args.period = period;
             println!("{}", step_json(&client.step(args).await?));
@@ -224,8 +233,15 @@ async fn main() -> Result<()> {
                 );
             }
         }
-        Command::Motions { task, image, top_k } => {
-            let ranked = client.query_motions(read(&image)?, &task, top_k).await?;
+        Command::Motions {
+            task,
+            image,
+            state,
+            top_k,
+        } => {
+            let ranked = client
+                .query_motions(read(&image)?, state, &task, top_k)
+                .await?;
             let out: Vec<Value> = ranked
                 .iter()
                 .map(|m| json!({"motion": m.motion, "log_prob": m.log_prob}))
@@ -251,7 +267,7 @@ async fn main() -> Result<()> {
                 .collect();
             println!(
                 "{}",
-                json!({"name": m.name, "trained": m.trained.unwrap_or(false), "training": m.training, "action_space": dims, "image_size": m.image_size})
+                json!({"name": m.name, "trained": m.trained.unwrap_or(false), "training": m.training, "action_space": dims, "image_size": m.image_size, "state_names": m.state_names})
             );
         }
     }

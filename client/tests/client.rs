@@ -51,7 +51,7 @@ async fn client_round_trips() {
         .unwrap();
     assert_eq!(labels, vec!["move arm right"]);
     assert_eq!(
-        c.query_motions(FRAME.to_vec(), "pick the red cube", 2)
+        c.query_motions(FRAME.to_vec(), vec![], "pick the red cube", 2)
             .await
             .unwrap()
             .len(),

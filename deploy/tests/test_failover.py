@@ -19,7 +19,7 @@ import pytest
 import websockets.sync.client
 
 from rth_client.client import RthClient, pb
-from rth_client.sim import TabletopEnv
+from rth_client.sim import HOME_STATE, TabletopEnv
 from rth_client.testing import free_port, running_server
 
 DEPLOY = Path(__file__).resolve().parents[1]
@@ -109,7 +109,7 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
                     # A sync step's reply carries the motion it predicted; an async
                     # one's comes before its next motion is decoded and carries none.
                     mode = "sync" if round_ == 2 and i % 2 == 0 else "async"
-                    robot.step(frame, TASK, session_id=s, episode_id="e1", mode=mode)
+                    robot.step(frame, TASK, session_id=s, episode_id="e1", mode=mode, state=HOME_STATE)
             homes = {s: where(replicas, s) for s in SESSIONS}
             assert all(len(h) == 1 for h in homes.values()), f"each session lives on one replica: {homes}"
             assert {h[0] for h in homes.values()} == {0, 1}, f"the hash spreads sessions over both replicas: {homes}"
@@ -119,7 +119,7 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
             corrected = moved[0]
             robot.set_correction(corrected, CORRECTION, expire_after_steps=10)
             # The robot learns of a correction from its next reply's state.
-            assert robot.step(frame, TASK, session_id=corrected, episode_id="e1").correction_active
+            assert robot.step(frame, TASK, session_id=corrected, episode_id="e1", state=HOME_STATE).correction_active
             last_motion = {s: robot.states[s].next_motion for s in SESSIONS}
 
             os.kill(replicas[victim].process.pid, signal.SIGKILL)
@@ -129,7 +129,7 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
             for _ in range(3):
                 for s in SESSIONS:
                     try:
-                        after.setdefault(s, []).append(robot.step(frame, TASK, session_id=s, episode_id="e1"))
+                        after.setdefault(s, []).append(robot.step(frame, TASK, session_id=s, episode_id="e1", state=HOME_STATE))
                     except grpc.RpcError:
                         failed += 1
             print(f"\nfailover: {3 * len(SESSIONS) + 1} steps before the kill, {sum(map(len, after.values()))} after, "

@@ -19,6 +19,7 @@ import pytest
 import yaml
 
 from rth_client.testing import free_port, running_server
+from rth_client.sim import HOME_STATE
 
 DEPLOY = Path(__file__).resolve().parents[1]
 TASK = "pick the red cube"
@@ -107,11 +108,11 @@ def prometheus_on_rth(tmp_path_factory):
             if proc.poll() is not None or time.time() > deadline:
                 pytest.fail(f"Prometheus did not scrape rth; see {work / 'prometheus.log'}")
             for mode in ["async", "sync", "flat"]:
-                client.step(frame, TASK, session_id=f"s-{mode}", mode=mode)
+                client.step(frame, TASK, session_id=f"s-{mode}", mode=mode, state=HOME_STATE)
             client.set_correction("s-async", "move arm forward", expire_after_steps=1)
-            client.step(frame, TASK, session_id="s-async")
+            client.step(frame, TASK, session_id="s-async", state=HOME_STATE)
             try:
-                client.step(frame, "", session_id="s-bad")  # an invalid_argument error
+                client.step(frame, "", session_id="s-bad", state=HOME_STATE)  # an invalid_argument error
             except Exception:
                 pass
             time.sleep(0.5)
@@ -125,7 +126,7 @@ def test_prometheus_step_latency_quantiles_match_the_steps(tmp_path):
     measures more: the gRPC transport, about 2 ms here for the Python client."""
     with running_server(tmp_path) as client, prometheus_scraping(client.http_url.removeprefix("http://"), tmp_path) as (base, proc):
         frame = np.zeros((96, 96, 3), np.uint8)
-        steps = [client.step(frame, TASK, session_id="q-sync", mode="sync") for _ in range(200)]
+        steps = [client.step(frame, TASK, session_id="q-sync", mode="sync", state=HOME_STATE) for _ in range(200)]
         server_ms = sorted(r.timings["total_ms"] for r in steps)
         client_ms = sorted(r.client_ms for r in steps)
         seen = scrapes(base)

@@ -68,7 +68,7 @@ fn pixels(policy: &Policy, n: usize) -> Vec<Tensor> {
 }
 
 fn step(policy: &Policy, frames: &[Tensor], mode: StepMode) {
-    let images = policy.encode_pixels(frames).unwrap();
+    let images = policy.encode_pixels(frames, &[]).unwrap();
     let inputs: Vec<StepInput> = images
         .iter()
         .map(|image| StepInput {
@@ -115,7 +115,7 @@ fn decode_all(
 /// the next-step motions have finished too.
 fn async_step_latency(policy: &Policy, frames: &[Tensor], action_first: bool) -> [Duration; 2] {
     let start = Instant::now();
-    let images = policy.encode_pixels(frames).unwrap();
+    let images = policy.encode_pixels(frames, &[]).unwrap();
     let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let motion = policy.motion_prompt(TASK).unwrap();
     fn over<'a>(images: &'a [Arc<ImageState>], prompt: &'a [u32]) -> Vec<PrefillItem<'a>> {
@@ -161,7 +161,7 @@ fn timed(f: impl FnOnce()) -> Duration {
 /// Async without sharing: each query encodes its own copy of the frame.
 fn async_unshared(policy: &Policy, frames: &[Tensor]) {
     let doubled: Vec<Tensor> = frames.iter().flat_map(|f| [f.clone(), f.clone()]).collect();
-    let images = policy.encode_pixels(&doubled).unwrap();
+    let images = policy.encode_pixels(&doubled, &[]).unwrap();
     let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let motion = policy.motion_prompt(TASK).unwrap();
     let queries: Vec<(QueryKind, &Arc<ImageState>, Vec<u32>)> = images
@@ -197,17 +197,27 @@ fn main() {
             for &b in BATCHES.iter().filter(|_| only.as_deref() != Some("steps")) {
                 let frames = pixels(&policy, b);
                 let stacked = Tensor::stack(&frames, 0).unwrap();
+                let states = (arch.state_dim > 0).then(|| {
+                    Tensor::zeros((b, arch.state_dim), candle_core::DType::F32, &Device::Cpu)
+                        .unwrap()
+                });
                 rows.push(Row {
                     threads,
                     what: "encode (ViT + image positions)".into(),
                     batch: b,
                     time: median(|| {
-                        policy.model.encode_images(&stacked).unwrap();
+                        policy
+                            .model
+                            .encode_images(&stacked, states.as_ref())
+                            .unwrap();
                     }),
                     flops: Some(b as f64 * arch.encode_flops()),
                     vs_flat: None,
                 });
-                let images = policy.model.encode_images(&stacked).unwrap();
+                let images = policy
+                    .model
+                    .encode_images(&stacked, states.as_ref())
+                    .unwrap();
                 let items: Vec<PrefillItem> = images
                     .iter()
                     .map(|image| PrefillItem {
@@ -252,7 +262,7 @@ fn main() {
                 });
             }
             motion_tokens = {
-                let image = policy.encode_pixels(&pixels(&policy, 1)).unwrap();
+                let image = policy.encode_pixels(&pixels(&policy, 1), &[]).unwrap();
                 let q = vec![(QueryKind::Motion, &image[0], motion_prompt.clone())];
                 policy.run_queries(&q).unwrap()[0].tokens.len()
             };

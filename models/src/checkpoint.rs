@@ -242,6 +242,10 @@ pub struct InitOptions {
     pub seed: u64,
     /// Storage type of the weights file; they load as f32 either way.
     pub storage: DType,
+    /// Robot state values the model reads beside each frame (none: pixels only).
+    pub state_names: Vec<String>,
+    /// Spatial-softmax keypoints (0: none).
+    pub keypoints: usize,
 }
 
 /// Writes a randomly initialized checkpoint, marked `trained: false`.
@@ -314,13 +318,16 @@ pub fn write_checkpoint(
 pub fn fresh_config(opts: &InitOptions) -> Result<(CheckpointConfig, String)> {
     let tokenizer_json = build_tokenizer_json(opts.action_space.bins);
     let tokenizer = PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), opts.action_space.bins)?;
-    let architecture =
-        ArchConfig::by_name(&opts.preset, tokenizer.vocab_size()).ok_or_else(|| {
+    let architecture = ArchConfig {
+        state_dim: opts.state_names.len(),
+        keypoints: opts.keypoints,
+        ..ArchConfig::by_name(&opts.preset, tokenizer.vocab_size()).ok_or_else(|| {
             ModelError::InvalidConfig(format!(
                 "unknown preset {:?}; use tiny or small",
                 opts.preset
             ))
-        })?;
+        })?
+    };
     let config = CheckpointConfig {
         name: opts.name.clone(),
         trained: false,
@@ -333,6 +340,7 @@ pub fn fresh_config(opts: &InitOptions) -> Result<(CheckpointConfig, String)> {
         labeler: LabelerConfig::for_space(&opts.action_space),
         action_space: opts.action_space.clone(),
         prompts: Default::default(),
+        state_names: opts.state_names.clone(),
         max_motion_tokens: 10,
         training_run: None,
     };

@@ -29,6 +29,19 @@ pub struct ArchConfig {
     pub max_decode_len: usize,
     pub layer_norm_eps: f64,
     pub activation: Activation,
+    /// Length of the robot state (proprioception) the model reads beside the
+    /// frame, as one extra image-side token; 0 for a model that sees only pixels.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub state_dim: usize,
+    /// Spatial-softmax keypoints read off the ViT's patch features: each is
+    /// the expected patch position under a learned softmax over patches, and
+    /// their coordinates together form one more image-side token. 0: none.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub keypoints: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl ArchConfig {
@@ -48,6 +61,8 @@ impl ArchConfig {
             max_decode_len: 16,
             layer_norm_eps: 1e-5,
             activation: Activation::QuickGelu,
+            state_dim: 0,
+            keypoints: 0,
         }
     }
 
@@ -72,8 +87,15 @@ impl ArchConfig {
         }
     }
 
-    pub fn image_tokens(&self) -> usize {
+    pub fn patch_tokens(&self) -> usize {
         (self.image_size / self.patch_size).pow(2)
+    }
+
+    /// Positions a frame contributes to the encoder: its patches, plus the
+    /// state token of a model that reads the robot state and the keypoint
+    /// token of one with keypoints.
+    pub fn image_tokens(&self) -> usize {
+        self.patch_tokens() + usize::from(self.state_dim > 0) + usize::from(self.keypoints > 0)
     }
 
     pub fn head_dim(&self) -> usize {
@@ -115,6 +137,12 @@ impl ArchConfig {
         if self.image_size > 1024 {
             return bad("architecture.image_size must be <= 1024".into());
         }
+        if self.state_dim > 64 {
+            return bad("architecture.state_dim must be <= 64".into());
+        }
+        if self.keypoints > 256 {
+            return bad("architecture.keypoints must be <= 256".into());
+        }
         if !(self.layer_norm_eps > 0.0 && self.layer_norm_eps < 1.0) {
             return bad("architecture.layer_norm_eps must be in (0, 1)".into());
         }
@@ -153,6 +181,10 @@ pub struct CheckpointConfig {
     pub prompts: PromptTemplates,
     /// Longest motion phrase, in tokens, a motion query may generate.
     pub max_motion_tokens: usize,
+    /// Names of the robot state values the model reads, in order
+    /// (`architecture.state_dim` of them); empty for a pixels-only model.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub state_names: Vec<String>,
     /// How a trained checkpoint was made (`rth-models train`); absent for untrained ones.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub training_run: Option<TrainingRun>,
@@ -207,6 +239,13 @@ impl CheckpointConfig {
             return bad("name is empty".into());
         }
         self.architecture.validate()?;
+        if self.state_names.len() != self.architecture.state_dim {
+            return bad(format!(
+                "state_names has {} names but architecture.state_dim is {}",
+                self.state_names.len(),
+                self.architecture.state_dim
+            ));
+        }
         self.action_space.validate()?;
         MotionLabeler::new(&self.action_space, &self.labeler)?;
         self.prompts.validate()?;
@@ -253,6 +292,7 @@ mod tests {
     fn cfg() -> CheckpointConfig {
         let space = ActionSpace::tabletop();
         CheckpointConfig {
+            state_names: vec![],
             name: "t".into(),
             trained: false,
             training: "none".into(),

@@ -37,6 +37,9 @@ pub struct CorrectionMeta {
     /// Width and height for `rgb8` frames (0 otherwise).
     pub frame_width: u32,
     pub frame_height: u32,
+    /// The robot state the step sent (empty if it sent none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub state: Vec<f32>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -187,6 +190,7 @@ mod tests {
                 frame_format: "png".into(),
                 frame_width: 0,
                 frame_height: 0,
+                state: vec![],
             },
             frame: vec![i as u8; 100],
         }

@@ -5,6 +5,7 @@
 //! MSE is over every action dimension after scaling each to [-1, 1] by its
 //! range, so a gripper error and an arm error weigh the same.
 
+use std::collections::BTreeSet;
 use std::sync::Arc;
 
 use candle_core::Device;
@@ -52,7 +53,7 @@ fn encode(policy: &Policy, examples: &Examples, idx: &[usize]) -> Result<Vec<Arc
         &mut StdRng::seed_from_u64(0),
         &Device::Cpu,
     )?;
-    policy.encode_pixels(&pixels)
+    policy.encode_pixels(&pixels, &examples.states(idx))
 }
 
 /// Motion queries on the frames `idx`; returns one phrase per frame.
@@ -155,6 +156,13 @@ fn dominant(motion: &LanguageMotion) -> Option<MotionComponent> {
     motion.components.first().copied()
 }
 
+/// The motion's directions as a set ("down and left" is "left and down").
+fn directions(policy: &Policy, motion: &str) -> Option<Vec<MotionComponent>> {
+    let mut components = policy.labeler.parse(motion).ok()?.components;
+    components.sort();
+    Some(components)
+}
+
 fn same_dominant(policy: &Policy, a: &str, b: &str) -> bool {
     match (policy.labeler.parse(a), policy.labeler.parse(b)) {
         (Ok(a), Ok(b)) => dominant(&a) == dominant(&b),
@@ -183,12 +191,51 @@ pub struct MotionAccuracy {
     pub label_changes_between_frames: f64,
 }
 
+/// The motion query on the episodes' first frames. The arm starts at home in
+/// every episode, so only where the objects are tells these frames apart: a
+/// query that cannot locate them gives each task one answer.
+#[derive(Debug, Clone, Serialize)]
+pub struct FirstFrames {
+    pub frames: usize,
+    /// Predicted and labeled motions with the same directions (in any order).
+    pub same_directions: f64,
+    /// Distinct directions among the predictions, summed over tasks.
+    pub distinct_predicted: usize,
+    /// The same among the labels.
+    pub distinct_labeled: usize,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct OfflineReport {
     pub steps: usize,
     pub episodes: usize,
     pub rows: Vec<MseRow>,
     pub motion_accuracy: MotionAccuracy,
+    pub first_frames: FirstFrames,
+}
+
+/// The first-frame probe over every episode of `examples`.
+fn first_frames(policy: &Policy, examples: &Examples) -> Result<FirstFrames> {
+    let firsts: Vec<usize> = (0..examples.all.len())
+        .filter(|&i| examples.all[i].frame_index == 0)
+        .collect();
+    let predicted = predict_motions(policy, examples, &firsts)?;
+    let mut same = 0;
+    let mut predicted_by_task = std::collections::BTreeMap::<&str, BTreeSet<_>>::new();
+    let mut labeled_by_task = std::collections::BTreeMap::<&str, BTreeSet<_>>::new();
+    for (&i, p) in firsts.iter().zip(&predicted) {
+        let ex = &examples.all[i];
+        let (got, want) = (directions(policy, p), directions(policy, &ex.next_motion));
+        same += usize::from(got.is_some() && got == want);
+        predicted_by_task.entry(&ex.task).or_default().insert(got);
+        labeled_by_task.entry(&ex.task).or_default().insert(want);
+    }
+    Ok(FirstFrames {
+        frames: firsts.len(),
+        same_directions: same as f64 / firsts.len().max(1) as f64,
+        distinct_predicted: predicted_by_task.values().map(BTreeSet::len).sum(),
+        distinct_labeled: labeled_by_task.values().map(BTreeSet::len).sum(),
+    })
 }
 
 /// The offline table: flat (if given) and RT-H with the motion from the
@@ -242,6 +289,7 @@ pub fn offline_report(
         label_changes += (examples.all[i].motion != *want) as usize;
     }
     let n = idx.len().max(1) as f64;
+    let first_frames = first_frames(rth, examples)?;
     let episodes: std::collections::BTreeSet<usize> =
         idx.iter().map(|&i| examples.all[i].episode).collect();
     Ok(OfflineReport {
@@ -254,6 +302,7 @@ pub fn offline_report(
             changes_between_frames: changes as f64 / n,
             label_changes_between_frames: label_changes as f64 / n,
         },
+        first_frames,
     })
 }
 

@@ -20,7 +20,7 @@ use crate::config::ArchConfig;
 use crate::error::{ModelError, Result};
 use crate::nn::{
     additive_mask, attention, embedding_table, lookup, merge_heads, single_query_attention,
-    split_heads, Kernels, LayerNorm, Linear, Mlp,
+    softmax_last_dim, split_heads, Kernels, LayerNorm, Linear, Mlp,
 };
 use crate::stats::{ModelStats, StatsSnapshot};
 
@@ -417,6 +417,104 @@ fn pixel_mean(vit_vb: &VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Tens
     }
 }
 
+/// Names of the robot state's normalization in a checkpoint's weights (not
+/// trained): `(state - mean) / std` is what the state token embeds.
+pub const STATE_MEAN: &str = "vit.state_mean";
+pub const STATE_STD: &str = "vit.state_std";
+
+/// The robot state's token: the normalized state through a linear map, for
+/// a model with `state_dim > 0`.
+struct StateToken {
+    mean: Tensor,
+    std: Tensor,
+    embed: Linear,
+}
+
+impl StateToken {
+    fn new(vit_vb: &VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Option<Self>> {
+        let n = cfg.state_dim;
+        if n == 0 {
+            return Ok(None);
+        }
+        Ok(Some(Self {
+            mean: vit_vb.get_with_hints(n, "state_mean", candle_nn::Init::Const(0.0))?,
+            std: vit_vb.get_with_hints(n, "state_std", candle_nn::Init::Const(1.0))?,
+            embed: Linear::new(vit_vb.pp("state_embed"), n, cfg.width)?,
+        }))
+    }
+
+    /// `[B, state_dim]` → `[B, 1, width]`.
+    fn forward(&self, states: &Tensor) -> candle_core::Result<Tensor> {
+        let normalized = states.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        self.embed.forward(&normalized)?.unsqueeze(1)
+    }
+}
+
+/// Spatial-softmax keypoints, as in robot-learning CNNs, on the centred
+/// pixels themselves: per keypoint a learned colour score for every pixel,
+/// softmaxed over the frame, gives an expected (x, y) in [-1, 1]; all
+/// coordinates go through a linear map into one token. With the mean frame
+/// subtracted, the static scene scores near zero and a keypoint can lock on
+/// one object's colour; the decoder then gets where it is as numbers, to the
+/// pixel, instead of having to find a patch by attention.
+struct KeypointToken {
+    scores: Linear,
+    embed: Linear,
+    /// `[S·S, 2]` pixel centres, row-major, x then y.
+    grid: Tensor,
+}
+
+/// Starting scale of the keypoint colour scores: a strongly coloured pixel
+/// of the centred frame (≈ ±1) then outscores the near-zero background by
+/// enough that a keypoint starts on objects, not on the frame's centre.
+const KEYPOINT_SCORE_INIT_STD: f64 = 5.0;
+
+impl KeypointToken {
+    fn new(vit_vb: &VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Option<Self>> {
+        let k = cfg.keypoints;
+        if k == 0 {
+            return Ok(None);
+        }
+        let s = cfg.image_size;
+        let centre = |i: usize| (2.0 * i as f32 + 1.0) / s as f32 - 1.0;
+        let grid: Vec<f32> = (0..s * s)
+            .flat_map(|n| [centre(n % s), centre(n / s)])
+            .collect();
+        let scores_vb = vit_vb.pp("keypoint_scores");
+        let init = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: KEYPOINT_SCORE_INIT_STD,
+        };
+        Ok(Some(Self {
+            scores: Linear::from_weights(
+                scores_vb.get_with_hints((3, k), "weight", init)?,
+                scores_vb.get_with_hints(k, "bias", candle_nn::Init::Const(0.0))?,
+            ),
+            embed: Linear::new(vit_vb.pp("keypoint_embed"), 2 * k, cfg.width)?,
+            grid: Tensor::from_vec(grid, (s * s, 2), vit_vb.device())?,
+        }))
+    }
+
+    /// Centred pixels `[B, 3, S, S]` → keypoint coordinates `[B, K, 2]`.
+    fn coordinates(&self, pixels: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        let (b, c, h, w) = pixels.dims4()?;
+        let rgb = pixels.reshape((b, c, h * w))?.transpose(1, 2)?; // [B, S·S, 3]
+                                                                   // [B, K, S·S]: each keypoint's distribution over the pixels.
+        let weights = softmax_last_dim(
+            &self.scores.forward(&rgb.contiguous()?)?.transpose(1, 2)?,
+            kernels,
+        )?;
+        weights.broadcast_matmul(&self.grid)
+    }
+
+    /// Centred pixels `[B, 3, S, S]` → `[B, 1, width]`.
+    fn forward(&self, pixels: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        let coords = self.coordinates(pixels, kernels)?;
+        let flat = coords.reshape((pixels.dim(0)?, coords.dim(1)? * 2))?;
+        self.embed.forward(&flat)?.unsqueeze(1)
+    }
+}
+
 /// The whole network.
 pub struct RthModel {
     cfg: ArchConfig,
@@ -426,6 +524,8 @@ pub struct RthModel {
     pixel_mean: Tensor,
     patch_embed: Linear,
     vit_positions: Tensor,
+    state_token: Option<StateToken>,
+    keypoint_token: Option<KeypointToken>,
     vit: Vec<EncoderBlock>,
     vit_norm: LayerNorm,
     image_proj: Linear,
@@ -451,7 +551,9 @@ impl RthModel {
         Ok(Self {
             pixel_mean: pixel_mean(&vit_vb, cfg)?,
             patch_embed: Linear::new(vit_vb.pp("patch_embed"), patch_dim, d)?,
-            vit_positions: embedding_table(vit_vb.clone(), cfg.image_tokens(), d, "positions")?,
+            vit_positions: embedding_table(vit_vb.clone(), cfg.patch_tokens(), d, "positions")?,
+            state_token: StateToken::new(&vit_vb, cfg)?,
+            keypoint_token: KeypointToken::new(&vit_vb, cfg)?,
             vit: (0..cfg.vit_layers)
                 .map(|i| EncoderBlock::new(vit_vb.pp(format!("layers.{i}")), cfg))
                 .collect::<candle_core::Result<_>>()?,
@@ -527,31 +629,65 @@ impl RthModel {
     }
 
     /// The ViT and the image positions of the encoder for a batch of frames
-    /// `[B, 3, S, S]`, run in chunks of at most [`BatchLimits::encode_frames`].
-    pub fn encode_images(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
+    /// `[B, 3, S, S]` and, for a model that reads one, their robot states
+    /// `[B, state_dim]` (ignored by a pixels-only model), run in chunks of at
+    /// most [`BatchLimits::encode_frames`].
+    pub fn encode_images(
+        &self,
+        pixels: &Tensor,
+        states: Option<&Tensor>,
+    ) -> Result<Vec<Arc<ImageState>>> {
         let batch = pixels.dim(0)?;
+        let states = match (&self.state_token, states) {
+            (None, _) => None,
+            (Some(_), Some(s)) if s.dims() == [batch, self.cfg.state_dim] => Some(s),
+            (Some(_), Some(s)) => {
+                return Err(ModelError::InvalidFrame(format!(
+                    "state must be [{batch}, {}], got {:?}",
+                    self.cfg.state_dim,
+                    s.dims()
+                )))
+            }
+            (Some(_), None) => {
+                return Err(ModelError::InvalidFrame(format!(
+                    "state is required: the model reads {} robot state values beside the frame",
+                    self.cfg.state_dim
+                )))
+            }
+        };
         let chunk = self.limits.encode_frames;
-        let mut states = Vec::with_capacity(batch);
+        let mut out = Vec::with_capacity(batch);
         for start in (0..batch).step_by(chunk) {
             let len = chunk.min(batch - start);
-            states.extend(self.encode_chunk(&pixels.narrow(0, start, len)?)?);
+            let part = states.map(|s| s.narrow(0, start, len)).transpose()?;
+            out.extend(self.encode_chunk(&pixels.narrow(0, start, len)?, part.as_ref())?);
         }
-        Ok(states)
+        Ok(out)
     }
 
-    fn encode_chunk(&self, pixels: &Tensor) -> Result<Vec<Arc<ImageState>>> {
+    fn encode_chunk(
+        &self,
+        pixels: &Tensor,
+        states: Option<&Tensor>,
+    ) -> Result<Vec<Arc<ImageState>>> {
         let batch = pixels.dim(0)?;
         let centered = pixels.broadcast_sub(&self.pixel_mean)?;
         let mut x = self
             .patch_embed
             .forward(&self.patchify(&centered)?)?
             .broadcast_add(&self.vit_positions)?;
+        if let (Some(token), Some(states)) = (&self.state_token, states) {
+            x = Tensor::cat(&[&x, &token.forward(states)?], 1)?;
+        }
         for block in &self.vit {
             x = block.forward(&x, None, None, self.kernels)?.0;
         }
         let mut x = self
             .image_proj
             .forward(&self.vit_norm.forward(&x, self.kernels)?)?;
+        if let Some(keypoints) = &self.keypoint_token {
+            x = Tensor::cat(&[&x, &keypoints.forward(&centered, self.kernels)?], 1)?;
+        }
         let mut encoder_kv = Vec::with_capacity(self.encoder.len());
         for block in &self.encoder {
             let (next, kv) = block.forward(&x, None, None, self.kernels)?;
@@ -813,7 +949,8 @@ impl ArchConfig {
     pub fn encode_flops(&self) -> f64 {
         let n = self.image_tokens() as f64;
         let d = self.width as f64;
-        let patch = 2.0 * n * (3 * self.patch_size * self.patch_size) as f64 * d;
+        let patch =
+            2.0 * self.patch_tokens() as f64 * (3 * self.patch_size * self.patch_size) as f64 * d;
         let layers = (self.vit_layers + self.encoder_layers) as f64 * self.block_flops(n, n);
         let proj = 2.0 * n * d * d;
         let cross = self.decoder_layers as f64 * 2.0 * n * d * 2.0 * d;
@@ -840,7 +977,119 @@ impl ArchConfig {
 
 #[cfg(test)]
 mod tests {
-    use super::length_groups;
+    use super::*;
+    use crate::checkpoint::seeded_weights;
+    use crate::nn::Kernels;
+
+    fn model_reading_state(dim: usize) -> RthModel {
+        let cfg = ArchConfig {
+            image_size: 24,
+            patch_size: 6,
+            width: 32,
+            heads: 2,
+            mlp_dim: 64,
+            vit_layers: 1,
+            encoder_layers: 1,
+            decoder_layers: 1,
+            state_dim: dim,
+            ..ArchConfig::tiny(300)
+        };
+        let weights = seeded_weights(&cfg, 3).unwrap();
+        let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+        RthModel::new(&cfg, vb, Kernels::Fused).unwrap()
+    }
+
+    fn cross_keys(state: &ImageState) -> Vec<f32> {
+        state.cross_kv[0]
+            .0
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    #[test]
+    fn the_state_is_one_more_image_position_and_changes_what_the_decoder_sees() {
+        let model = model_reading_state(3);
+        let pixels = Tensor::zeros((2, 3, 24, 24), DType::F32, &Device::Cpu).unwrap();
+        let states = Tensor::new(&[[0f32, 0.0, 0.0], [0.5, -1.0, 2.0]], &Device::Cpu).unwrap();
+        let images = model.encode_images(&pixels, Some(&states)).unwrap();
+        assert_eq!(images[0].image_tokens(), 16 + 1);
+        assert_ne!(cross_keys(&images[0]), cross_keys(&images[1]));
+
+        let err = model
+            .encode_images(&pixels, None)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("state is required"), "{err}");
+        let short = Tensor::zeros((2, 2), DType::F32, &Device::Cpu).unwrap();
+        let err = model
+            .encode_images(&pixels, Some(&short))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("state must be [2, 3]"), "{err}");
+    }
+
+    #[test]
+    fn a_keypoint_lands_on_the_pixel_its_colour_score_picks() {
+        let cfg = ArchConfig {
+            image_size: 4,
+            patch_size: 2,
+            width: 4,
+            keypoints: 1,
+            ..ArchConfig::tiny(300)
+        };
+        let dev = Device::Cpu;
+        // The keypoint scores red: 50 × the red channel.
+        let weights = std::collections::HashMap::from([
+            (
+                "keypoint_scores.weight".to_string(),
+                Tensor::new(&[[50f32], [0.], [0.]], &dev).unwrap(),
+            ),
+            (
+                "keypoint_scores.bias".to_string(),
+                Tensor::zeros(1, DType::F32, &dev).unwrap(),
+            ),
+            (
+                "keypoint_embed.weight".to_string(),
+                Tensor::zeros((2, 4), DType::F32, &dev).unwrap(),
+            ),
+            (
+                "keypoint_embed.bias".to_string(),
+                Tensor::zeros(4, DType::F32, &dev).unwrap(),
+            ),
+        ]);
+        let vb = VarBuilder::from_tensors(weights, DType::F32, &dev);
+        let token = KeypointToken::new(&vb, &cfg).unwrap().unwrap();
+        // A 4×4 frame, red only at pixel (x 3, y 1).
+        let mut pixels = vec![0f32; 3 * 16];
+        pixels[4 + 3] = 1.0;
+        let pixels = Tensor::from_vec(pixels, (1, 3, 4, 4), &dev).unwrap();
+        let xy: Vec<f32> = token
+            .coordinates(&pixels, Kernels::Fused)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(
+            (xy[0] - 0.75).abs() < 1e-3 && (xy[1] + 0.25).abs() < 1e-3,
+            "{xy:?}"
+        );
+    }
+
+    #[test]
+    fn a_pixels_only_model_ignores_a_state() {
+        let model = model_reading_state(0);
+        let pixels = Tensor::zeros((1, 3, 24, 24), DType::F32, &Device::Cpu).unwrap();
+        let state = Tensor::new(&[[1f32, 2.0]], &Device::Cpu).unwrap();
+        let with = model.encode_images(&pixels, Some(&state)).unwrap();
+        let without = model.encode_images(&pixels, None).unwrap();
+        assert_eq!(with[0].image_tokens(), 16);
+        assert_eq!(cross_keys(&with[0]), cross_keys(&without[0]));
+    }
 
     #[test]
     fn length_groups_bound_padding_and_size() {

@@ -97,20 +97,96 @@ impl Policy {
         )
     }
 
-    /// Encodes frames given as `[3, S, S]` pixel tensors, in one batch.
-    pub fn encode_pixels(&self, pixels: &[Tensor]) -> Result<Vec<Arc<ImageState>>> {
+    /// Whether the model reads a robot state beside each frame.
+    pub fn reads_state(&self) -> bool {
+        self.config.architecture.state_dim > 0
+    }
+
+    /// All-zero robot states for `n` frames (for warm-up and benchmarks);
+    /// none for a pixels-only model.
+    pub fn zero_states(&self, n: usize) -> Vec<Vec<f32>> {
+        match self.config.architecture.state_dim {
+            0 => vec![],
+            dim => vec![vec![0.0; dim]; n],
+        }
+    }
+
+    /// Checks one robot state against what the model reads: its length and
+    /// that every value is finite. Any state passes for a pixels-only model,
+    /// which ignores it.
+    pub fn check_state(&self, state: &[f32]) -> Result<()> {
+        let dim = self.config.architecture.state_dim;
+        if dim == 0 {
+            return Ok(());
+        }
+        if state.len() != dim {
+            return Err(ModelError::InvalidFrame(format!(
+                "robot state has {} values; the model reads {dim}: {}",
+                state.len(),
+                self.config.state_names.join(", ")
+            )));
+        }
+        if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+            let name = &self.config.state_names[i];
+            return Err(ModelError::InvalidFrame(format!(
+                "robot state value {i} ({name}) is not a finite number"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Encodes frames given as `[3, S, S]` pixel tensors, in one batch, with
+    /// their robot states: one per frame for a model that reads the state
+    /// (else an error), ignored by one that does not.
+    pub fn encode_pixels(
+        &self,
+        pixels: &[Tensor],
+        states: &[Vec<f32>],
+    ) -> Result<Vec<Arc<ImageState>>> {
         if pixels.is_empty() {
             return Ok(vec![]);
         }
-        self.model.encode_images(&Tensor::stack(pixels, 0)?)
+        let states = self.state_tensor(states, pixels.len())?;
+        self.model
+            .encode_images(&Tensor::stack(pixels, 0)?, states.as_ref())
     }
 
-    pub fn encode_frames(&self, frames: &[Frame<'_>]) -> Result<Vec<Arc<ImageState>>> {
+    pub(crate) fn state_tensor(
+        &self,
+        states: &[Vec<f32>],
+        frames: usize,
+    ) -> Result<Option<Tensor>> {
+        let dim = self.config.architecture.state_dim;
+        if dim == 0 || states.is_empty() {
+            return Ok(None);
+        }
+        if states.len() != frames {
+            return Err(ModelError::InvalidFrame(format!(
+                "{} robot states for {frames} frames",
+                states.len()
+            )));
+        }
+        for state in states {
+            self.check_state(state)?;
+        }
+        let flat: Vec<f32> = states.concat();
+        Ok(Some(Tensor::from_vec(
+            flat,
+            (frames, dim),
+            self.model.device(),
+        )?))
+    }
+
+    pub fn encode_frames(
+        &self,
+        frames: &[Frame<'_>],
+        states: &[Vec<f32>],
+    ) -> Result<Vec<Arc<ImageState>>> {
         let pixels = frames
             .iter()
             .map(|&f| self.frame_pixels(f))
             .collect::<Result<Vec<_>>>()?;
-        self.encode_pixels(&pixels)
+        self.encode_pixels(&pixels, states)
     }
 
     fn prompt_ids(&self, prompt: String, field: &str) -> Result<Vec<u32>> {

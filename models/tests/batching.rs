@@ -81,7 +81,7 @@ fn jobs(policy: &Policy) -> Vec<Job> {
 /// The job's frame encoded and its prompt prefilled, each in a batch of one.
 fn prefill_alone(policy: &Policy, pixels: &[Tensor], job: &Job) -> Arc<PrefilledQuery> {
     let image = policy
-        .encode_pixels(&[pixels[job.frame].clone()])
+        .encode_pixels(&[pixels[job.frame].clone()], &[])
         .unwrap()
         .remove(0);
     let q = policy
@@ -128,10 +128,10 @@ fn a_query_decodes_the_same_alone_and_in_a_mixed_batch() {
     let reference: Vec<_> = jobs.iter().map(|j| alone(&policy, &pixels, j)).collect();
 
     // Shared image states: one encoding per frame, both of its queries use it.
-    let shared = policy.encode_pixels(&pixels).unwrap();
+    let shared = policy.encode_pixels(&pixels, &[]).unwrap();
     // Unshared: frame 0 encoded a second time for its action query.
     let extra = policy
-        .encode_pixels(&[pixels[0].clone(), pixels[1].clone()])
+        .encode_pixels(&[pixels[0].clone(), pixels[1].clone()], &[])
         .unwrap();
     let state_for = |i: usize| -> &Arc<ImageState> {
         if i == 1 {
@@ -205,7 +205,7 @@ fn the_second_query_over_a_shared_image_state_does_no_image_work() {
     let policy = policy();
     let pixels = frames(&policy, 1);
     let before = policy.model.stats();
-    let image = policy.encode_pixels(&pixels).unwrap().remove(0);
+    let image = policy.encode_pixels(&pixels, &[]).unwrap().remove(0);
     let encoded = policy.model.stats() - before;
     assert_eq!((encoded.vit_frames, encoded.image_encoder_frames), (1, 1));
 
@@ -226,7 +226,10 @@ fn the_second_query_over_a_shared_image_state_does_no_image_work() {
 #[test]
 fn async_step_is_one_model_round_and_sync_is_two() {
     let policy = policy();
-    let image = policy.encode_pixels(&frames(&policy, 1)).unwrap().remove(0);
+    let image = policy
+        .encode_pixels(&frames(&policy, 1), &[])
+        .unwrap()
+        .remove(0);
     let task = "pick the red cube";
     let run = |mode, previous| {
         let before = policy.model.stats();
@@ -292,7 +295,10 @@ fn teacher_forcing_computes_what_incremental_decoding_computes() {
 #[test]
 fn beam_search_returns_distinct_grammatical_motions_best_first() {
     let policy = policy();
-    let image = policy.encode_pixels(&frames(&policy, 1)).unwrap().remove(0);
+    let image = policy
+        .encode_pixels(&frames(&policy, 1), &[])
+        .unwrap()
+        .remove(0);
     let ranked = policy
         .top_motions(&image, "pick the red cube", 6, 4)
         .unwrap();
@@ -313,7 +319,7 @@ fn rows_dropped_mid_decode_leave_the_others_unchanged() {
     let pixels = frames(&policy, 3);
     let jobs = jobs(&policy);
     let reference: Vec<Finished<usize>> = jobs.iter().map(|j| alone(&policy, &pixels, j)).collect();
-    let images = policy.encode_pixels(&pixels).unwrap();
+    let images = policy.encode_pixels(&pixels, &[]).unwrap();
     let items: Vec<PrefillItem> = jobs
         .iter()
         .map(|j| PrefillItem {

@@ -60,7 +60,7 @@ fn the_untrained_checkpoint_is_labeled_untrained_and_answers_from_a_png() {
     assert!(!policy.config.trained);
     assert!(policy.config.training.contains("UNTRAINED"));
     let png = png_frame();
-    let images = policy.encode_frames(&[Frame::Encoded(&png)]).unwrap();
+    let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
     let input = StepInput {
         image: &images[0],
         task: "pick the red cube",
@@ -82,6 +82,8 @@ fn init_is_reproducible_from_its_seed() {
         action_space: ActionSpace::tabletop(),
         seed,
         storage: DType::F16,
+        state_names: vec![],
+        keypoints: 0,
     };
     let (a, b, c) = (
         tempfile::tempdir().unwrap(),
@@ -226,7 +228,7 @@ fn the_shipped_checkpoints_are_trained_and_still_give_their_recorded_answers() {
         let run = policy.config.training_run.as_ref().unwrap();
         assert_eq!(run.objective, objective);
         assert!(run.command.contains("rth-models train"), "{}", run.command);
-        let images = policy.encode_frames(&[Frame::Encoded(&png)]).unwrap();
+        let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
         let input = StepInput {
             image: &images[0],
             task: &recorded.task,

@@ -38,7 +38,7 @@ fn teacher_forced(
     prompts: &[&[u32]],
     inputs: &Tensor,
 ) -> Tensor {
-    let images = model.encode_images(pixels).unwrap();
+    let images = model.encode_images(pixels, None).unwrap();
     let items: Vec<PrefillItem> = images
         .iter()
         .zip(prompts)
@@ -133,7 +133,7 @@ mod runs {
     use std::sync::atomic::{AtomicBool, Ordering};
 
     use candle_core::Device;
-    use rth_models::model::PIXEL_MEAN;
+    use rth_models::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
     use rth_models::nn::max_abs_diff;
     use rth_models::training::examples::Augmentation;
     use rth_models::training::{
@@ -167,6 +167,8 @@ mod runs {
             augmentation: Augmentation::default(),
             // The fixture's two episodes are cut short, so neither succeeded.
             include_failed: true,
+            state: false,
+            keypoints: 0,
             resume: false,
             init: None,
             command: "test".into(),
@@ -294,7 +296,7 @@ mod runs {
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tabletop.png"),
         )
         .unwrap();
-        let images = policy.encode_frames(&[Frame::Encoded(&png)]).unwrap();
+        let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
         let step = policy
             .step(
                 &[StepInput {
@@ -321,6 +323,104 @@ mod runs {
         assert!(log.iter().all(|l| l.motion_loss.is_none()));
         let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
         assert_eq!(policy.config.training_run.unwrap().objective, "flat");
+    }
+
+    #[test]
+    fn a_state_run_reads_the_datasets_state_and_its_checkpoint_needs_one() {
+        let out = tempfile::tempdir().unwrap();
+        let state_opts = |out: &Path, init| TrainOptions {
+            state: true,
+            init,
+            ..options(out, 4, false)
+        };
+        train(
+            state_opts(out.path(), None),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let best = out.path().join(BEST_DIR);
+        let policy = load_policy_dir(&best, &Device::Cpu).unwrap();
+        let names = ["hand_x", "hand_y", "hand_z", "hand_yaw", "gripper"];
+        assert_eq!(policy.config.state_names, names);
+        assert_eq!(policy.config.architecture.state_dim, 5);
+
+        // The normalization is the training states', not the initial 0 and 1.
+        let weights =
+            candle_core::safetensors::load(best.join("model.safetensors"), &Device::Cpu).unwrap();
+        let mean: Vec<f32> = weights[STATE_MEAN].to_vec1().unwrap();
+        let std: Vec<f32> = weights[STATE_STD].to_vec1().unwrap();
+        assert!(mean[2] > 0.0, "hand_z is above the table: {mean:?}");
+        assert!(
+            std.iter().all(|s| *s > 0.0) && std[..3].iter().all(|s| *s != 1.0),
+            "{std:?}"
+        );
+
+        let png = std::fs::read(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tabletop.png"),
+        )
+        .unwrap();
+        let err = policy
+            .encode_frames(&[Frame::Encoded(&png)], &[])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("state is required"), "{err}");
+        let err = policy
+            .encode_frames(&[Frame::Encoded(&png)], &[vec![0.0; 4]])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("has 4 values; the model reads 5: hand_x"),
+            "{err}"
+        );
+        let images = policy
+            .encode_frames(&[Frame::Encoded(&png)], &[vec![0.5, 0.0, 0.2, 0.0, 1.0]])
+            .unwrap();
+        let input = StepInput {
+            image: &images[0],
+            task: "pick the red cube",
+            previous_motion: None,
+        };
+        assert_eq!(
+            policy.step(&[input], StepMode::Sync).unwrap()[0]
+                .action
+                .len(),
+            8
+        );
+
+        // --state on a pixels-only parent adds the input and keeps the rest.
+        let parent = tempfile::tempdir().unwrap();
+        train(
+            options(parent.path(), 2, false),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let child = tempfile::tempdir().unwrap();
+        let parent_best = parent.path().join(BEST_DIR);
+        train(
+            TrainOptions {
+                steps: 1,
+                peak_lr: 1e-9,
+                ..state_opts(child.path(), Some(parent_best.clone()))
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let load = |dir: &Path| {
+            candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap()
+        };
+        let (before, after) = (load(&parent_best), load(&child.path().join(LAST_DIR)));
+        assert!(!before.contains_key(STATE_MEAN) && after.contains_key(STATE_MEAN));
+        let name = "vit.patch_embed.weight";
+        let diff = max_abs_diff(&before[name], &after[name]).unwrap();
+        assert!(
+            diff < 1e-4,
+            "the parent's weights carry over, off by {diff}"
+        );
     }
 
     #[test]

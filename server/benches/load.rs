@@ -125,7 +125,9 @@ fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool) -> f64 {
     let pixels = Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu).unwrap();
     pool.install(|| {
         let t = Instant::now();
-        let images = policy.encode_pixels(&[pixels]).unwrap();
+        let images = policy
+            .encode_pixels(&[pixels], &policy.zero_states(1))
+            .unwrap();
         let input = StepInput {
             image: &images[0],
             task: "pick the red cube",

@@ -12,7 +12,9 @@ use crate::engine::Engine;
 use crate::error::ServeError;
 use crate::recorder::CorrectionRecorder;
 use crate::sessions::{correction_view, Correction, CorrectionView, Session, SessionStore};
-use crate::validation::{check_id, check_task, frame_pixels, FrameInput, ResumeCorrection};
+use crate::validation::{
+    check_id, check_state, check_task, frame_pixels, FrameInput, ResumeCorrection,
+};
 
 pub struct AppState {
     pub policy: Arc<Policy>,
@@ -68,6 +70,8 @@ pub struct ModelView {
     pub image_size: usize,
     pub prompts: rth_models::prompts::PromptTemplates,
     pub modes: Vec<&'static str>,
+    /// The robot state values each step must send, in order (empty: none).
+    pub state_names: Vec<String>,
 }
 
 pub const MODES: [&str; 4] = ["async", "sync", "fixed_frequency", "flat"];
@@ -259,6 +263,7 @@ impl AppState {
             image_size: cfg.architecture.image_size,
             prompts: cfg.prompts.clone(),
             modes: MODES.to_vec(),
+            state_names: cfg.state_names.clone(),
         }
     }
 
@@ -285,11 +290,13 @@ impl AppState {
     pub async fn top_motions(
         &self,
         frame: Option<FrameInput>,
+        state: Vec<f32>,
         task: String,
         top_k: u32,
         beam_width: u32,
     ) -> Result<Vec<rth_models::policy::RankedMotion>, ServeError> {
         check_task(&task)?;
+        check_state(&self.policy, &state)?;
         let top_k = if top_k == 0 { 5 } else { top_k as usize };
         let beam_width = if beam_width == 0 {
             top_k.max(8)
@@ -309,7 +316,7 @@ impl AppState {
         let frame = frame.ok_or_else(|| ServeError::invalid("frame", "is missing"))?;
         let (_, pixels) = frame_pixels(&self.policy, frame).await?;
         self.engine
-            .top_motions(pixels, task, beam_width, top_k)
+            .top_motions(pixels, state, task, beam_width, top_k)
             .await
     }
 }

@@ -120,6 +120,15 @@ pub struct ServerConfig {
     /// Observation key of the task instruction.
     #[arg(long, env = "RTH_OPENPI_PROMPT_KEY", default_value = "prompt")]
     pub openpi_prompt_key: String,
+    /// Observation keys that may hold the robot state, tried in order (read
+    /// by a checkpoint with `state_names`).
+    #[arg(
+        long,
+        env = "RTH_OPENPI_STATE_KEYS",
+        value_delimiter = ',',
+        default_value = "observation/state,state"
+    )]
+    pub openpi_state_key: Vec<String>,
     /// Querying mode of openpi steps whose observation names no `mode`
     /// (async, sync or flat).
     #[arg(long, env = "RTH_OPENPI_MODE", default_value = "async")]
@@ -200,7 +209,16 @@ impl ServerConfig {
             )
         })?;
         Ok(crate::openpi::OpenpiConfig {
-            keys: crate::openpi::codec::ObservationKeys { image, prompt },
+            keys: crate::openpi::codec::ObservationKeys {
+                image,
+                prompt,
+                state: self
+                    .openpi_state_key
+                    .iter()
+                    .map(|k| k.trim().to_string())
+                    .filter(|k| !k.is_empty())
+                    .collect(),
+            },
             mode,
         })
     }

@@ -75,6 +75,8 @@ pub struct NextMotion {
 /// A frame and the queries to run over it, sharing one image encoding.
 pub struct FrameJob {
     pub pixels: Tensor,
+    /// The robot state the frame was taken in (empty for a pixels-only model).
+    pub state: Vec<f32>,
     pub queries: Vec<QuerySpec>,
     /// Queries that run over the same frame once `queries` are decoded,
     /// without queueing again; their tokens follow in the result.
@@ -84,9 +86,15 @@ pub struct FrameJob {
 }
 
 impl FrameJob {
-    pub fn new(pixels: Tensor, queries: Vec<QuerySpec>, deadline: Instant) -> Self {
+    pub fn new(
+        pixels: Tensor,
+        state: Vec<f32>,
+        queries: Vec<QuerySpec>,
+        deadline: Instant,
+    ) -> Self {
         Self {
             pixels,
+            state,
             queries,
             follow_up: None,
             next_motion: None,
@@ -117,6 +125,7 @@ pub struct FrameResult {
 
 struct BeamJob {
     pixels: Tensor,
+    state: Vec<f32>,
     task: String,
     beam_width: usize,
     top_k: usize,
@@ -271,6 +280,7 @@ impl Engine {
     pub async fn top_motions(
         &self,
         pixels: Tensor,
+        state: Vec<f32>,
         task: String,
         beam_width: usize,
         top_k: usize,
@@ -278,12 +288,23 @@ impl Engine {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::Beam(BeamJob {
             pixels,
+            state,
             task,
             beam_width,
             top_k,
             reply,
         }))?;
         rx.await.unwrap_or_else(|_| Err(dropped_job()))
+    }
+}
+
+/// A frame's state as [`Policy::encode_pixels`] takes it: none for a
+/// pixels-only model, which ignores what a client sent.
+fn states_of(policy: &Policy, state: Vec<f32>) -> Vec<Vec<f32>> {
+    if policy.reads_state() {
+        vec![state]
+    } else {
+        vec![]
     }
 }
 
@@ -370,7 +391,9 @@ impl Worker {
             candle_core::DType::F32,
             self.policy.model.device(),
         )?;
-        let images = self.policy.encode_pixels(&[pixels])?;
+        let images = self
+            .policy
+            .encode_pixels(&[pixels], &self.policy.zero_states(1))?;
         let input = rth_models::StepInput {
             image: &images[0],
             task: "warm up",
@@ -517,8 +540,12 @@ impl Worker {
             return;
         }
         let pixels: Vec<Tensor> = frames.iter().map(|(j, _, _)| j.pixels.clone()).collect();
+        let states: Vec<Vec<f32>> = frames
+            .iter()
+            .flat_map(|(j, _, _)| states_of(&self.policy, j.state.clone()))
+            .collect();
         let admitted = Instant::now();
-        let images = match self.policy.encode_pixels(&pixels) {
+        let images = match self.policy.encode_pixels(&pixels, &states) {
             Ok(images) => images,
             Err(e) => {
                 for (_, reply, _) in frames {
@@ -793,7 +820,7 @@ impl Worker {
     fn run_beam(&mut self, beam: BeamJob) {
         let result = self
             .policy
-            .encode_pixels(&[beam.pixels])
+            .encode_pixels(&[beam.pixels], &states_of(&self.policy, beam.state))
             .and_then(|images| {
                 self.policy
                     .top_motions(&images[0], &beam.task, beam.beam_width, beam.top_k)

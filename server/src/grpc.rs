@@ -83,6 +83,7 @@ fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
         episode_id: req.episode_id,
         task: req.task,
         client_time_unix_us: req.client_time_unix_us,
+        state: req.state,
         resume: req.resume.map(|r| ResumeState {
             step_index: r.step_index,
             next_motion: r.next_motion,
@@ -193,6 +194,7 @@ fn model_info(v: ModelView) -> pb::ModelInfo {
             .collect(),
         bins: v.bins,
         image_size: v.image_size as u32,
+        state_names: v.state_names,
         prompts: Some(pb::PromptTemplates {
             motion: v.prompts.motion,
             action: v.prompts.action,
@@ -320,7 +322,13 @@ impl Policy for GrpcService {
         let r = request.into_inner();
         let motions = self
             .app
-            .top_motions(frame_input(r.frame)?, r.task, r.top_k, r.beam_width)
+            .top_motions(
+                frame_input(r.frame)?,
+                r.state,
+                r.task,
+                r.top_k,
+                r.beam_width,
+            )
             .await?;
         Ok(Response::new(pb::QueryMotionsResponse {
             motions: motions

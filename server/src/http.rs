@@ -255,6 +255,8 @@ struct MotionsBody {
     top_k: u32,
     #[serde(default)]
     beam_width: u32,
+    #[serde(default)]
+    state: Vec<f32>,
 }
 
 async fn motions(
@@ -264,7 +266,7 @@ async fn motions(
     let frame = json_frame(b.image_base64, b.raw)?;
     let motions = s
         .app
-        .top_motions(frame, b.task, b.top_k, b.beam_width)
+        .top_motions(frame, b.state, b.task, b.top_k, b.beam_width)
         .await?;
     let motions: Vec<_> = motions
         .into_iter()
@@ -295,6 +297,8 @@ struct StepJson {
     #[serde(default)]
     client_time_unix_us: u64,
     resume: Option<ResumeState>,
+    #[serde(default)]
+    state: Vec<f32>,
 }
 
 /// A step body: JSON with a base64 frame, or a multipart form with an `image` file.
@@ -315,6 +319,7 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
             task: b.task,
             client_time_unix_us: b.client_time_unix_us,
             resume: b.resume,
+            state: b.state,
         });
     }
     if !content_type.starts_with("multipart/form-data") {
@@ -343,6 +348,7 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
             "mode",
             "period",
             "client_time_unix_us",
+            "state",
         ]
         .contains(&name.as_str())
         {
@@ -385,9 +391,29 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
         episode_id: text("episode_id")?,
         mode: Mode::parse(&text("mode")?, period)?,
         client_time_unix_us: number("client_time_unix_us")?,
+        state: state_field(&text("state")?)?,
         frame: fields.remove("image").map(FrameInput::Encoded),
         resume: None,
     })
+}
+
+/// A multipart `state` field: the values comma-separated (`0.1,-0.2,0.3`).
+fn state_field(text: &str) -> Result<Vec<f32>, ServeError> {
+    let text = text.trim();
+    if text.is_empty() {
+        return Ok(vec![]);
+    }
+    text.split(',')
+        .enumerate()
+        .map(|(i, v)| {
+            v.trim().parse::<f32>().map_err(|_| {
+                ServeError::invalid(
+                    "state",
+                    format!("value {i} ({:?}) is not a number", v.trim()),
+                )
+            })
+        })
+        .collect()
 }
 
 fn deadline(headers: &HeaderMap, default: Duration) -> Result<Duration, ServeError> {

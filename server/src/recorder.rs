@@ -177,6 +177,7 @@ mod tests {
                 frame_format: "png".into(),
                 frame_width: 0,
                 frame_height: 0,
+                state: vec![],
             },
             frame: vec![1, 2, 3],
         }

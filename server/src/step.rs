@@ -82,6 +82,7 @@ fn motion_text(policy: &Policy, tokens: &[u32]) -> Result<String, ServeError> {
 struct Rounds<'a> {
     app: &'a AppState,
     pixels: &'a Tensor,
+    state: &'a [f32],
     deadline: Instant,
     timings: StepTimings,
 }
@@ -99,7 +100,12 @@ impl Rounds<'_> {
         follow_up: Option<FollowUp>,
         next_motion: Option<NextMotion>,
     ) -> Result<Vec<Vec<u32>>, ServeError> {
-        let mut job = FrameJob::new(self.pixels.clone(), queries, self.deadline);
+        let mut job = FrameJob::new(
+            self.pixels.clone(),
+            self.state.to_vec(),
+            queries,
+            self.deadline,
+        );
         job.follow_up = follow_up;
         job.next_motion = next_motion;
         let result = self.app.engine.run(job).await?;
@@ -316,6 +322,7 @@ async fn step_in_session(
     let mut rounds = Rounds {
         app,
         pixels: &step.pixels,
+        state: &step.state,
         deadline: started + deadline,
         timings: StepTimings::default(),
     };
@@ -485,6 +492,7 @@ async fn record_correction(
             frame_format: format.to_string(),
             frame_width: width,
             frame_height: height,
+            state: step.state.clone(),
         },
         frame: step.frame.clone().into_bytes(),
     };

@@ -141,6 +141,7 @@ pub struct RawStep {
     pub mode: Mode,
     pub client_time_unix_us: u64,
     pub resume: Option<ResumeState>,
+    pub state: Vec<f32>,
 }
 
 /// A checked step: ids and task bounded, frame decoded into model pixels.
@@ -150,6 +151,8 @@ pub struct ValidStep {
     pub task: String,
     pub frame: FrameInput,
     pub pixels: Tensor,
+    /// The robot state, checked against what the model reads.
+    pub state: Vec<f32>,
     pub mode: Mode,
     pub client_time_unix_us: u64,
     pub resume: Option<ResumeState>,
@@ -195,6 +198,47 @@ pub fn check_task(task: &str) -> Result<(), ServeError> {
     }
     if task.chars().any(char::is_control) {
         return Err(ServeError::invalid("task", "contains control characters"));
+    }
+    Ok(())
+}
+
+/// Most robot state values a request may carry.
+pub const MAX_STATE_VALUES: usize = 64;
+
+/// Checks a request's robot state: finite values, and exactly what the model
+/// reads when it reads one. A pixels-only model ignores the state.
+pub fn check_state(policy: &Policy, state: &[f32]) -> Result<(), ServeError> {
+    if policy.reads_state() && state.is_empty() {
+        return Err(ServeError::invalid(
+            "state",
+            format!(
+                "is missing: the model reads the robot state ({})",
+                policy.config.state_names.join(", ")
+            ),
+        ));
+    }
+    if state.len() > MAX_STATE_VALUES {
+        return Err(ServeError::invalid(
+            "state",
+            format!("has {} values, more than {MAX_STATE_VALUES}", state.len()),
+        ));
+    }
+    if let Some(i) = state.iter().position(|v| !v.is_finite()) {
+        return Err(ServeError::invalid(
+            "state",
+            format!("value {i} is not a finite number"),
+        ));
+    }
+    let dim = policy.config.architecture.state_dim;
+    if dim > 0 && state.len() != dim {
+        return Err(ServeError::invalid(
+            "state",
+            format!(
+                "has {} values; the model reads {dim}: {}",
+                state.len(),
+                policy.config.state_names.join(", ")
+            ),
+        ));
     }
     Ok(())
 }
@@ -258,6 +302,7 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
                 .map_err(|e| ServeError::invalid("resume.next_motion", e.to_string()))?;
         }
     }
+    check_state(policy, &raw.state)?;
     let frame = raw
         .frame
         .ok_or_else(|| ServeError::invalid("frame", "is missing"))?;
@@ -268,6 +313,7 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
         task: raw.task,
         frame,
         pixels,
+        state: raw.state,
         mode,
         client_time_unix_us: raw.client_time_unix_us,
         resume: raw.resume,
@@ -308,6 +354,49 @@ mod tests {
         assert!(check_step_index(0).is_ok() && check_step_index(MAX_STEP_INDEX).is_ok());
         let err = check_step_index(u64::MAX).unwrap_err().to_string();
         assert!(err.contains("resume.step_index"), "{err}");
+    }
+
+    fn policy(dir: &str) -> Policy {
+        rth_models::load_policy_dir(dir.as_ref(), &candle_core::Device::Cpu).unwrap()
+    }
+
+    /// An untrained tiny model that reads the simulator's five state values.
+    fn policy_reading_state() -> Policy {
+        let dir = tempfile::tempdir().unwrap();
+        let names = ["hand_x", "hand_y", "hand_z", "hand_yaw", "gripper"];
+        let opts = rth_models::InitOptions {
+            name: "reads-state".into(),
+            preset: "tiny".into(),
+            action_space: rth_models::ActionSpace::tabletop(),
+            seed: 0,
+            storage: candle_core::DType::F32,
+            state_names: names.map(String::from).to_vec(),
+            keypoints: 0,
+        };
+        rth_models::init_checkpoint(dir.path(), &opts).unwrap();
+        policy(dir.path().to_str().unwrap())
+    }
+
+    #[test]
+    fn a_state_must_be_finite_and_what_the_model_reads() {
+        let message = |p: &Policy, state: &[f32]| check_state(p, state).unwrap_err().to_string();
+        let pixels_only = policy(rth_models::UNTRAINED_CHECKPOINT_DIR);
+        assert!(check_state(&pixels_only, &[]).is_ok());
+        assert!(
+            check_state(&pixels_only, &[1.0, 2.0]).is_ok(),
+            "ignored, any length"
+        );
+        assert!(message(&pixels_only, &[0.0, f32::NAN]).contains("state: value 1 is not a finite"));
+        assert!(message(&pixels_only, &[0.0; 65]).contains("more than 64"));
+
+        let reads = policy_reading_state();
+        assert!(check_state(&reads, &[0.0, 0.0, 0.25, 0.0, -1.0]).is_ok());
+        assert!(message(&reads, &[])
+            .contains("state: is missing: the model reads the robot state (hand_x,"));
+        assert!(
+            message(&reads, &[0.0; 3]).contains("state: has 3 values; the model reads 5: hand_x")
+        );
+        assert!(message(&reads, &[0.0, 0.0, f32::INFINITY, 0.0, 0.0]).contains("value 2"));
     }
 
     #[test]

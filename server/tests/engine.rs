@@ -41,7 +41,12 @@ fn in_a_minute() -> Instant {
 }
 
 fn job(policy: &Policy) -> FrameJob {
-    FrameJob::new(pixels(policy), vec![motion_query(policy)], in_a_minute())
+    FrameJob::new(
+        pixels(policy),
+        vec![],
+        vec![motion_query(policy)],
+        in_a_minute(),
+    )
 }
 
 /// An async step's job: its action query, and its next-step motion answered
@@ -50,6 +55,7 @@ fn async_step(policy: &Policy) -> (FrameJob, oneshot::Receiver<Result<Vec<u32>, 
     let (reply, motion) = oneshot::channel();
     let mut step = FrameJob::new(
         pixels(policy),
+        vec![],
         vec![action_query(policy, "move arm forward")],
         in_a_minute(),
     );
@@ -140,6 +146,7 @@ async fn a_motion_first_step_encodes_its_frame_once() {
     let alone = engine
         .run(FrameJob::new(
             pixels(&policy),
+            vec![],
             vec![action_query(&policy, &motion)],
             in_a_minute(),
         ))

@@ -97,6 +97,7 @@ async fn grpc_step_stream_model_and_label() {
             task: "pick the red cube".into(),
             top_k: 3,
             beam_width: 6,
+            ..Default::default()
         })
         .await
         .unwrap()

@@ -60,10 +60,24 @@ def step_result(r) -> StepResult:
     )
 
 
-def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0):
+def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None):
+    """`state`: the robot state when the frame was taken, in the model's
+    `state_names` order (`model_info()`); a checkpoint that reads one needs it."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
-    return pb.StepRequest(session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=MODES[mode], period=period)
+    return pb.StepRequest(
+        session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=MODES[mode], period=period,
+        state=encode_state(state),
+    )
+
+
+def encode_state(state) -> list[float]:
+    if state is None:
+        return []
+    values = np.asarray(state, dtype=np.float64)
+    if values.ndim != 1 or not np.all(np.isfinite(values)):
+        raise ValueError(f"state must be a 1-D sequence of finite numbers, got {values.shape} {values.dtype}")
+    return [float(v) for v in values]
 
 
 def encode_frame(frame) -> "pb.Frame":
@@ -114,9 +128,9 @@ class RthClient:
     def remember(self, response):
         self.states[response.session_id] = response.state
 
-    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0) -> StepResult:
+    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None) -> StepResult:
         start = time.perf_counter()
-        request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period))
+        request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period, state))
         r = self._call(self.stub.Step, request, session_id)
         self.remember(r)
         result = step_result(r)

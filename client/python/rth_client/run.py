@@ -73,7 +73,7 @@ def run_episode(
     report = EpisodeReport(task, seed, False, 0, False, 0.0)
     start = time.perf_counter()
     with StreamingSession(client, session_id, task, episode_id=episode_id, mode=mode) as session:
-        pending = session.submit(frame)
+        pending = session.submit(frame, env.proprio())
         for _ in range(max_steps):
             result = pending.result(client.timeout)
             report.client_ms.append(result.client_ms)
@@ -84,7 +84,7 @@ def run_episode(
             if on_step is not None:
                 on_step(frame, result)
             if overlap:
-                pending = session.submit(frame)
+                pending = session.submit(frame, env.proprio())
             executing = time.perf_counter()
             frame = env.step(result.action)
             if hz > 0:
@@ -95,7 +95,7 @@ def run_episode(
             if deadline is not None and time.perf_counter() >= deadline:
                 break
             if not overlap:
-                pending = session.submit(frame)
+                pending = session.submit(frame, env.proprio())
     report.wall_s = time.perf_counter() - start
     report.success = bool(env.success())
     return report

@@ -67,9 +67,10 @@ class StreamingSession:
             if not future.done():
                 future.set_exception(error)
 
-    def submit(self, frame) -> Future:
-        """Queues a step for `frame` (validated here) and returns a Future of its StepResult."""
-        request = self.client.with_resume(step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period))
+    def submit(self, frame, state=None) -> Future:
+        """Queues a step for `frame` and the robot `state` it was taken in
+        (validated here) and returns a Future of its StepResult."""
+        request = self.client.with_resume(step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period, state))
         future: Future = Future()
         with self._lock:
             if self._closed:
@@ -78,9 +79,9 @@ class StreamingSession:
             self._requests.put(request)
         return future
 
-    def step(self, frame, timeout: float | None = None):
+    def step(self, frame, state=None, timeout: float | None = None):
         """submit() and wait."""
-        return self.submit(frame).result(timeout if timeout is not None else self.client.timeout)
+        return self.submit(frame, state).result(timeout if timeout is not None else self.client.timeout)
 
     def close(self):
         """Ends the stream after the submitted steps are answered."""

@@ -30,6 +30,9 @@ GRIP_RATE = 1.0  # change of the closedness command (-1 open .. +1 closed) per u
 TIMESTEP = 0.002
 SUBSTEPS = int(1 / (CONTROL_HZ * TIMESTEP))
 HOME = np.array([0.0, 0.0, 0.25])
+# The robot state (`TabletopEnv.proprio()`, dataset.STATE_NAMES) right after reset():
+# the hand at home, unrotated, gripper open.
+HOME_STATE = np.array([*HOME, 0.0, -1.0])
 WORKSPACE_LOW = np.array([-0.3, -0.3, 0.02])
 WORKSPACE_HIGH = np.array([0.3, 0.3, 0.4])
 

@@ -15,7 +15,7 @@ import pyte
 import pytest
 
 from rth_client.console import ESC, Operator, read_escape
-from rth_client.sim import TabletopEnv
+from rth_client.sim import HOME_STATE, TabletopEnv
 
 TASK = "pick the red cube"
 COLS, ROWS = 140, 24
@@ -89,19 +89,19 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
     term = console(server, "py-console")
     try:
         term.wait_for("waiting for the session's first step")  # subscribed: the snapshot came
-        first = server.step(frame, TASK, session_id="py-console", episode_id="c0")
+        first = server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE)
         screen = term.wait_for(f"step: {first.step_index}")
         assert "checkpoint rth-tabletop (trained)" in screen and f"predicted motion: {first.predicted_motion}" in screen
 
         term.send(LEFT_ARROW)
         term.wait_for("CORRECTING 'move arm left'")
-        corrected = server.step(frame, TASK, session_id="py-console", episode_id="c0")
+        corrected = server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE)
         assert corrected.correction_active and corrected.motion_used == "move arm left"
         term.wait_for("motion used:      move arm left   [CORRECTION]")
 
         term.send(b"p")
         term.wait_for("POLICY in control")
-        released = server.step(frame, TASK, session_id="py-console", episode_id="c0")
+        released = server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE)
         assert not released.correction_active
         assert released.motion_used == corrected.predicted_motion
 
@@ -109,7 +109,7 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
         term.wait_for("motion> _")
         term.send(b"move arm up and close gripper\r")
         term.wait_for("CORRECTING 'move arm up and close gripper'")
-        assert server.step(frame, TASK, session_id="py-console", episode_id="c0").motion_used == "move arm up and close gripper"
+        assert server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE).motion_used == "move arm up and close gripper"
 
         term.send(b"/")
         term.send(b"juggle the cube\r")
@@ -119,20 +119,20 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
         assert term.proc.wait(timeout=15) == 0
     finally:
         term.close()
-    after_quit = server.step(frame, TASK, session_id="py-console", episode_id="c0")
+    after_quit = server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE)
     assert not after_quit.correction_active, "quitting returns control to the policy"
 
 
 def test_an_unanswered_reask_returns_control_to_the_policy(server, frame):
     # Only waits here: keeping a correction in time is tested with a fake clock below.
-    server.step(frame, TASK, session_id="py-reask", episode_id="r0")
+    server.step(frame, TASK, session_id="py-reask", episode_id="r0", state=HOME_STATE)
     term = console(server, "py-reask", reask=1.0)
     try:
         term.wait_for("next step: 1")
         term.send(b"w")
         term.wait_for("KEEP 'move arm up'?")
         term.wait_for("no answer: control returned to the policy")
-        assert not server.step(frame, TASK, session_id="py-reask", episode_id="r0").correction_active
+        assert not server.step(frame, TASK, session_id="py-reask", episode_id="r0", state=HOME_STATE).correction_active
     finally:
         term.close()
 
@@ -208,7 +208,7 @@ def test_an_80_column_terminal_shows_every_action_value(server, frame):
     term = console(server, "py-narrow", cols=80)
     try:
         term.wait_for("waiting for the session's first step")
-        result = server.step(frame, TASK, session_id="py-narrow", episode_id="n0")
+        result = server.step(frame, TASK, session_id="py-narrow", episode_id="n0", state=HOME_STATE)
         gripper = float(result.action[-1])  # the tabletop's last dimension
         term.wait_for(f"gripper {gripper:+.3f}")
     finally:

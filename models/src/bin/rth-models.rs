@@ -46,6 +46,13 @@ enum Command {
         /// Weight storage type: f32 or f16 (weights load as f32 either way).
         #[arg(long, default_value = "f16")]
         dtype: String,
+        /// Names of the robot state values the model reads beside each frame,
+        /// comma-separated (e.g. hand_x,hand_y,hand_z,hand_yaw,gripper).
+        #[arg(long, value_delimiter = ',')]
+        state_names: Vec<String>,
+        /// Spatial-softmax keypoints over the frame (0: none).
+        #[arg(long, default_value_t = 0)]
+        keypoints: usize,
     },
     /// Print a checkpoint's config.
     Info {
@@ -92,6 +99,10 @@ enum Command {
         /// Use this motion instead of predicting one (a correction).
         #[arg(long)]
         motion: Option<String>,
+        /// The robot state the frame was seen in, comma-separated (for a
+        /// checkpoint that reads one; its config lists `state_names`).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        state: Vec<f32>,
         /// Also list the top-k motions by beam search.
         #[arg(long, default_value_t = 0)]
         top_k: usize,
@@ -182,6 +193,14 @@ struct TrainArgs {
     /// Also train on failed episodes (only sensible for tiny test datasets).
     #[arg(long)]
     include_failed: bool,
+    /// Give the model the robot state (the datasets' `state_names`) as an
+    /// input beside the frame; with --init, adds it to a pixels-only checkpoint.
+    #[arg(long)]
+    state: bool,
+    /// Add this many spatial-softmax keypoints over the image patches (a
+    /// token of where things are); 0 keeps the checkpoint's.
+    #[arg(long, default_value_t = 0)]
+    keypoints: usize,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
@@ -209,6 +228,8 @@ fn main() -> Result<()> {
             action_space,
             seed,
             name,
+            state_names,
+            keypoints,
             dtype,
         } => {
             let action_space = match action_space.as_str() {
@@ -233,6 +254,8 @@ fn main() -> Result<()> {
                     action_space,
                     seed,
                     storage,
+                    state_names,
+                    keypoints,
                 },
             )?;
             eprintln!(
@@ -315,6 +338,7 @@ fn main() -> Result<()> {
             image,
             task,
             motion,
+            state,
             top_k,
             flat,
             threads,
@@ -325,7 +349,12 @@ fn main() -> Result<()> {
             let bytes =
                 std::fs::read(&image).with_context(|| format!("reading {}", image.display()))?;
             let out = pool.install(|| -> Result<serde_json::Value> {
-                let images = policy.encode_frames(&[Frame::Encoded(&bytes)])?;
+                let states: Vec<Vec<f32>> = if state.is_empty() {
+                    vec![]
+                } else {
+                    vec![state]
+                };
+                let images = policy.encode_frames(&[Frame::Encoded(&bytes)], &states)?;
                 let input = StepInput {
                     image: &images[0],
                     task: &task,

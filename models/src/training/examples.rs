@@ -23,6 +23,8 @@ pub struct Example {
     pub task: String,
     /// `image_size`² RGB8 pixels, row-major.
     pub pixels: Vec<u8>,
+    /// The robot state the frame was seen in (the dataset's `state_names`).
+    pub state: Vec<f32>,
     pub action: Vec<f32>,
     /// The labeled motion of this step's own action (the action query's condition).
     pub motion: String,
@@ -77,6 +79,15 @@ impl Examples {
         let mut prompt_cache: HashMap<(String, String), Vec<u32>> = HashMap::new();
         for (d, dir) in dirs.iter().enumerate() {
             let dataset = Dataset::open(dir)?;
+            if policy.reads_state() && dataset.info.state_names != policy.config.state_names {
+                return Err(dataset_error(
+                    dir,
+                    format!(
+                        "state_names {:?} are not the ones the checkpoint reads {:?}",
+                        dataset.info.state_names, policy.config.state_names
+                    ),
+                ));
+            }
             if dataset.info.action_names != policy.actions.space().names() {
                 return Err(dataset_error(
                     dir,
@@ -141,6 +152,7 @@ impl Examples {
                         action_prompt,
                         task: step.task,
                         pixels: img.into_raw(),
+                        state: step.state,
                         action_tokens: bins
                             .iter()
                             .map(|b| policy.tokenizer.action_base + b)
@@ -212,6 +224,40 @@ impl Examples {
         idx.iter()
             .map(|&i| frame_pixels(&self.all[i].pixels, self.image_size, norm, aug, rng, device))
             .collect()
+    }
+
+    /// The robot states of the steps `idx`.
+    pub fn states(&self, idx: &[usize]) -> Vec<Vec<f32>> {
+        idx.iter().map(|&i| self.all[i].state.clone()).collect()
+    }
+
+    /// Per-value mean and standard deviation of the robot states of the steps
+    /// `idx`; a value that never varies gets std 1 (it carries nothing to scale).
+    pub fn state_moments(&self, idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
+        let dim = idx.first().map_or(0, |&i| self.all[i].state.len());
+        let n = idx.len().max(1) as f64;
+        let mut sum = vec![0f64; dim];
+        let mut sq = vec![0f64; dim];
+        for &i in idx {
+            for (k, &v) in self.all[i].state.iter().enumerate().take(dim) {
+                sum[k] += v as f64;
+                sq[k] += (v as f64) * (v as f64);
+            }
+        }
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let std = sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| {
+                let sd = (q / n - m * m).max(0.0).sqrt();
+                if sd > 1e-6 {
+                    sd as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        (mean.into_iter().map(|m| m as f32).collect(), std)
     }
 
     /// The mean normalized frame of the steps `idx`, `[1, 3, S, S]` (no augmentation).

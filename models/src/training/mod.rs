@@ -33,7 +33,7 @@ use crate::checkpoint::{
 use crate::config::{CheckpointConfig, ParentCheckpoint, TrainingRun};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
-use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN};
+use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN, STATE_MEAN, STATE_STD};
 use crate::nn::Kernels;
 use crate::policy::Policy;
 use crate::vocab::PolicyTokenizer;
@@ -72,6 +72,10 @@ pub struct TrainOptions {
     pub augmentation: Augmentation,
     /// Train on failed episodes too (only for tiny test datasets).
     pub include_failed: bool,
+    /// Read the robot state beside the frame (added to a pixels-only `init`).
+    pub state: bool,
+    /// Spatial-softmax keypoints to add (0: keep the checkpoint's).
+    pub keypoints: usize,
     pub resume: bool,
     /// Start from this trained checkpoint's weights, mean frame, architecture
     /// and tokenizer (fine-tuning), with a fresh optimizer and schedule.
@@ -189,7 +193,9 @@ impl Trainer {
             PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), config.action_space.bins)?;
         let policy = Policy::new(config.clone(), tokenizer, serve_model)?;
         let mut vars: HashMap<String, Var> = varmap.data().lock().expect("not poisoned").clone();
-        vars.remove(PIXEL_MEAN);
+        for fixed in [PIXEL_MEAN, STATE_MEAN, STATE_STD] {
+            vars.remove(fixed);
+        }
         let optimizer = AdamW::new(
             &vars,
             AdamWConfig {
@@ -209,13 +215,13 @@ impl Trainer {
         })
     }
 
-    /// Sets the mean frame both models subtract (they share the variable).
-    fn set_pixel_mean(&self, mean: &Tensor) -> Result<()> {
+    /// Sets a fixed (untrained) tensor both models share, such as the mean frame.
+    fn set_fixed(&self, name: &str, value: &Tensor) -> Result<()> {
         let data = self.varmap.data().lock().expect("not poisoned");
         let var = data
-            .get(PIXEL_MEAN)
-            .ok_or_else(|| ModelError::Checkpoint(format!("the run has no {PIXEL_MEAN}")))?;
-        Ok(var.set(mean)?)
+            .get(name)
+            .ok_or_else(|| ModelError::Checkpoint(format!("the run has no {name}")))?;
+        Ok(var.set(value)?)
     }
 
     fn weights(&self) -> HashMap<String, Tensor> {
@@ -245,7 +251,10 @@ impl Trainer {
             rng,
             &device,
         )?;
-        let images = model.encode_images(&Tensor::stack(&pixels, 0)?)?;
+        let states = self
+            .policy
+            .state_tensor(&examples.states(batch), batch.len())?;
+        let images = model.encode_images(&Tensor::stack(&pixels, 0)?, states.as_ref())?;
         let mut items: Vec<PrefillItem> = batch
             .iter()
             .zip(&images)
@@ -413,6 +422,49 @@ fn ensure_pixel_mean(weights: &mut HashMap<String, Tensor>, size: usize) -> Resu
     Ok(false)
 }
 
+/// Adds the inputs a run asks for and the checkpoint lacks: with `--state`
+/// the robot state (the first dataset's `state_names`), with `--keypoints K`
+/// spatial-softmax keypoints; their weights start fresh (seeded), the rest
+/// are kept. Returns the config and whether the state input is new (so its
+/// normalization still has to be computed from the training data).
+fn with_added_inputs(
+    mut config: CheckpointConfig,
+    weights: &mut HashMap<String, Tensor>,
+    opts: &TrainOptions,
+) -> Result<(CheckpointConfig, bool)> {
+    let arch = &mut config.architecture;
+    let add_state = opts.state && arch.state_dim == 0;
+    if add_state {
+        let first = &opts.datasets[0];
+        let names = crate::dataset::Dataset::open(first)?.info.state_names;
+        if names.is_empty() {
+            return Err(ModelError::Dataset {
+                path: first.clone(),
+                reason: "--state: the dataset records no robot state (its state_names is empty)"
+                    .into(),
+            });
+        }
+        arch.state_dim = names.len();
+        config.state_names = names;
+    }
+    let add_keypoints = opts.keypoints > 0 && arch.keypoints != opts.keypoints;
+    if add_keypoints && arch.keypoints > 0 {
+        return Err(ModelError::InvalidConfig(format!(
+            "--keypoints {}: the checkpoint already has {} keypoints",
+            opts.keypoints, arch.keypoints
+        )));
+    }
+    if add_keypoints {
+        arch.keypoints = opts.keypoints;
+    }
+    if add_state || add_keypoints {
+        for (name, tensor) in seeded_weights(&config.architecture, opts.seed)? {
+            weights.entry(name).or_insert(tensor);
+        }
+    }
+    Ok((config, add_state))
+}
+
 /// A checkpoint directory's config, weights (as stored) and `tokenizer.json`.
 fn read_checkpoint(dir: &Path) -> Result<(CheckpointConfig, HashMap<String, Tensor>, String)> {
     let files = CheckpointFiles::read_dir(dir)?;
@@ -490,7 +542,9 @@ pub fn train(
         best_val_action_mse: f64::INFINITY,
         elapsed_secs: 0.0,
     };
-    // Whether the weights already hold the mean frame (else it is computed below).
+    // Whether the weights already hold the mean frame (else it is computed
+    // below), and whether the state input is new (its moments likewise).
+    let mut new_state = false;
     let (mut trainer, mut state, has_pixel_mean) = match (&resume_from, &opts.init) {
         (Some(dir), _) => {
             let (config, weights, tokenizer_json) = read_checkpoint(dir)?;
@@ -523,6 +577,8 @@ pub fn train(
             // The mean frame describes the data, so fine-tuning on other data
             // (another camera, say) computes it anew.
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
+            let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
+            new_state = added;
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
             (trainer, fresh_state, false)
         }
@@ -533,9 +589,13 @@ pub fn train(
                 action_space: ActionSpace::tabletop(),
                 seed: opts.seed,
                 storage: DType::F32,
+                state_names: vec![],
+                keypoints: 0,
             })?;
             let mut weights = seeded_weights(&config.architecture, opts.seed)?;
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
+            let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
+            new_state = added;
             let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, None)?;
             (trainer, fresh_state, false)
         }
@@ -555,11 +615,15 @@ pub fn train(
         )));
     }
     if !has_pixel_mean {
-        trainer.set_pixel_mean(&examples.mean_pixels(
-            &train_idx,
-            &trainer.config.image,
-            &Device::Cpu,
-        )?)?;
+        trainer.set_fixed(
+            PIXEL_MEAN,
+            &examples.mean_pixels(&train_idx, &trainer.config.image, &Device::Cpu)?,
+        )?;
+    }
+    if new_state {
+        let (mean, std) = examples.state_moments(&train_idx);
+        trainer.set_fixed(STATE_MEAN, &Tensor::new(mean, &Device::Cpu)?)?;
+        trainer.set_fixed(STATE_STD, &Tensor::new(std, &Device::Cpu)?)?;
     }
     let split = (
         episodes_of(&examples, &train_idx),

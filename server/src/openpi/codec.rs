@@ -20,6 +20,8 @@ pub struct ObservationKeys {
     /// Tried in order; the first present one is the frame.
     pub image: Vec<String>,
     pub prompt: String,
+    /// Tried in order; the first present one is the robot state (optional).
+    pub state: Vec<String>,
 }
 
 /// One observation, checked.
@@ -30,6 +32,8 @@ pub struct Observation {
     pub session_id: Option<String>,
     pub episode_id: String,
     pub mode: Option<Mode>,
+    /// Empty when the observation has none.
+    pub state: Vec<f32>,
 }
 
 fn key_text<'a>(key: &'a ValueRef<'a>) -> Option<&'a str> {
@@ -145,6 +149,68 @@ fn frame(field: &str, value: &ValueRef<'_>) -> Result<FrameInput, String> {
     })
 }
 
+/// Most robot state values read from one observation.
+const MAX_STATE_VALUES: usize = 64;
+
+/// A robot state: a 1-D float32 or float64 array (`msgpack_numpy`), or a
+/// msgpack list of numbers.
+fn state(field: &str, value: &ValueRef<'_>) -> Result<Vec<f32>, String> {
+    if let ValueRef::Array(items) = value {
+        if items.len() > MAX_STATE_VALUES {
+            return Err(format!("{field}: more than {MAX_STATE_VALUES} values"));
+        }
+        return items
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                match v {
+                    ValueRef::F32(x) => Some(*x),
+                    ValueRef::F64(x) => Some(*x as f32),
+                    ValueRef::Integer(n) => n.as_f64().map(|x| x as f32),
+                    _ => None,
+                }
+                .ok_or_else(|| format!("{field}: value {i} is not a number"))
+            })
+            .collect();
+    }
+    let Some(array) = ndarray(field, value)? else {
+        return Err(format!(
+            "{field}: expected a float array (msgpack_numpy) or a list of numbers"
+        ));
+    };
+    let width = match array.dtype {
+        "<f4" | "float32" => 4,
+        "<f8" | "float64" => 8,
+        other => {
+            return Err(format!(
+                "{field}: dtype {other} is not accepted; send float32 or float64"
+            ))
+        }
+    };
+    let n = match array.shape[..] {
+        [n] | [1, n] => n,
+        _ => return Err(format!("{field}: shape {:?} is not a vector", array.shape)),
+    };
+    if n > MAX_STATE_VALUES {
+        return Err(format!("{field}: more than {MAX_STATE_VALUES} values"));
+    }
+    if array.data.len() != n * width {
+        return Err(format!(
+            "{field}: {} data bytes do not fill shape {:?}",
+            array.data.len(),
+            array.shape
+        ));
+    }
+    Ok(array
+        .data
+        .chunks_exact(width)
+        .map(|b| match b.try_into() {
+            Ok(four) => f32::from_le_bytes(four),
+            Err(_) => f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
+        })
+        .collect())
+}
+
 fn text(field: &str, value: &ValueRef<'_>) -> Result<String, String> {
     match value {
         ValueRef::String(s) => s
@@ -188,6 +254,14 @@ pub fn parse_observation(bytes: &[u8], keys: &ObservationKeys) -> Result<Observa
         .find_map(|k| lookup(map, k).map(|v| (k, v)))
         .ok_or_else(|| invalid(format!("no image under {}", keys.image.join(" or "))))?;
     let frame = frame(image_key, image).map_err(invalid)?;
+    let state = match keys
+        .state
+        .iter()
+        .find_map(|k| lookup(map, k).map(|v| (k, v)))
+    {
+        Some((key, value)) => state(key, value).map_err(invalid)?,
+        None => vec![],
+    };
     let optional_text = |name: &str| -> Result<Option<String>, ServeError> {
         entry(map, name)
             .map(|v| text(name, v).map_err(invalid))
@@ -211,6 +285,7 @@ pub fn parse_observation(bytes: &[u8], keys: &ObservationKeys) -> Result<Observa
         session_id: optional_text("session_id")?,
         episode_id: optional_text("episode_id")?.unwrap_or_default(),
         mode,
+        state,
     })
 }
 
@@ -252,6 +327,7 @@ mod tests {
         ObservationKeys {
             image: vec!["observation/image".into(), "images/cam_high".into()],
             prompt: "prompt".into(),
+            state: vec!["observation/state".into()],
         }
     }
 
@@ -283,12 +359,13 @@ mod tests {
                 "observation/image",
                 u8_array(vec![7; 2 * 4 * 3], &[2, 4, 3], "|u1"),
             ),
-            ("observation/state", u8_array(vec![0; 3], &[3], "|u1")),
+            ("observation/state", f32_array(&[0.5, -1.0, 2.0], &[3])),
             ("prompt", Value::from("pick the red cube")),
             ("episode_id", Value::from("ep-1")),
         ])
         .unwrap();
         assert_eq!(obs.prompt, "pick the red cube");
+        assert_eq!(obs.state, [0.5, -1.0, 2.0]);
         assert_eq!(obs.episode_id, "ep-1");
         assert!(obs.session_id.is_none() && obs.mode.is_none());
         match obs.frame {
@@ -349,6 +426,41 @@ mod tests {
             ("mode", Value::from("turbo"))
         ])
         .contains("mode"));
+    }
+
+    #[test]
+    fn a_state_comes_as_a_float_array_or_a_list_and_is_optional() {
+        let image = || {
+            (
+                "observation/image",
+                u8_array(vec![0; 12], &[2, 2, 3], "|u1"),
+            )
+        };
+        let prompt = || ("prompt", Value::from("pick the red cube"));
+        let with =
+            |state: Value| observation(vec![image(), prompt(), ("observation/state", state)]);
+        let f64s: Vec<u8> = [0.25f64, -1.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(
+            with(u8_array(f64s, &[1, 2], "<f8")).unwrap().state,
+            [0.25, -1.0]
+        );
+        let list = Value::Array(vec![Value::from(1), Value::F64(0.5), Value::F32(-2.0)]);
+        assert_eq!(with(list).unwrap().state, [1.0, 0.5, -2.0]);
+        assert!(observation(vec![image(), prompt()])
+            .unwrap()
+            .state
+            .is_empty());
+
+        let message = |state| with(state).unwrap_err().to_string();
+        assert!(message(u8_array(vec![0; 3], &[3], "|u1")).contains("float32 or float64"));
+        assert!(message(u8_array(vec![0; 16], &[2, 2], "<f4")).contains("not a vector"));
+        assert!(message(u8_array(vec![0; 6], &[2], "<f4")).contains("fill"));
+        assert!(message(Value::Array(vec![Value::from("x")])).contains("value 0 is not a number"));
+        assert!(message(Value::Array(vec![Value::from(0); 65])).contains("more than 64"));
+        assert!(message(Value::from("0,1")).contains("list of numbers"));
     }
 
     #[test]

@@ -80,20 +80,16 @@ fn metadata(s: &OpenpiState, session_id: &str) -> Value {
         ("action_horizon", Value::from(1u64)),
         ("image_size", Value::from(model.image_size as u64)),
         ("mode", Value::from(s.config.mode.name())),
-        (
-            "image_keys",
-            Value::Array(
-                s.config
-                    .keys
-                    .image
-                    .iter()
-                    .map(|k| Value::from(k.as_str()))
-                    .collect(),
-            ),
-        ),
+        ("image_keys", strings(&s.config.keys.image)),
         ("prompt_key", Value::from(s.config.keys.prompt.as_str())),
+        ("state_keys", strings(&s.config.keys.state)),
+        ("state_names", strings(&model.state_names)),
         ("session_id", Value::from(session_id)),
     ])
+}
+
+fn strings(items: &[String]) -> Value {
+    Value::Array(items.iter().map(|k| Value::from(k.as_str())).collect())
 }
 
 fn reply(outcome: &StepOutcome) -> Value {
@@ -130,6 +126,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         session_id: named_session,
         episode_id,
         mode,
+        state,
     } = codec::parse_observation(bytes, &s.config.keys)?;
     let raw = RawStep {
         session_id: named_session.unwrap_or_else(|| session_id.to_string()),
@@ -139,6 +136,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         mode: mode.unwrap_or(s.config.mode),
         client_time_unix_us: 0,
         resume: None,
+        state,
     };
     check_deadline(&s.app, s.app.default_deadline)?;
     let valid = validate_step(&s.app.policy, raw).await?;

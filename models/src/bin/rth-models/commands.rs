@@ -68,6 +68,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
             }
         },
         include_failed: args.include_failed,
+        state: args.state,
+        keypoints: args.keypoints,
         resume: args.resume,
         init: args.init.clone(),
         command: std::env::args()
@@ -262,6 +264,14 @@ fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
         "Its answer changes between consecutive frames on {:.1} % of steps (the labels change on {:.1} %; a query blind to the image never changes)",
         100.0 * acc.changes_between_frames,
         100.0 * acc.label_changes_between_frames
+    );
+    let first = &report.first_frames;
+    println!(
+        "On the {} first frames (arm at home, only the objects differ): same directions as the label {:.1} %; {} distinct answers over the tasks against {} distinct labels (a query that cannot locate the objects gives one per task)",
+        first.frames,
+        100.0 * first.same_directions,
+        first.distinct_predicted,
+        first.distinct_labeled
     );
     if forced.is_empty() {
         return;
