@@ -128,7 +128,12 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             tracing::warn!(%addr, "listening beyond loopback with auth off: anyone who can reach it can drive the robot; set --auth-tokens-file");
         }
     }
-    let openpi = Arc::new(config.openpi()?);
+    let mut openpi = config.openpi()?;
+    if !policy.reads_state() {
+        // A pixels-only model ignores the state, so a client's is not parsed either.
+        openpi.keys.state.clear();
+    }
+    let openpi = Arc::new(openpi);
     let (shutdown, stop) = watch::channel(false);
     let app = Arc::new(AppState {
         policy,

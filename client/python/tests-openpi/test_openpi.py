@@ -213,3 +213,30 @@ def test_api_keys_as_openpi_sends_them(tmp_path, frame):
         assert refused.value.response.status_code == 401
         policy = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key="s3cret")
         assert policy.infer({"observation/image": frame, "prompt": TASK})["actions"].shape == (1, 8)
+
+
+def test_a_checkpoint_that_reads_the_robot_state_gets_observation_state(tmp_path, frame):
+    import subprocess
+
+    from rth_client.binaries import repo_root
+    from rth_client.dataset import STATE_NAMES
+
+    rth_models = repo_root() / "target" / "debug" / "rth-models"
+    checkpoint = tmp_path / "reads-state"
+    subprocess.run([str(rth_models), "init", "--out", str(checkpoint), "--state-names", ",".join(STATE_NAMES)], check=True, capture_output=True)
+    port = free_port()
+    with running_server(tmp_path, ("--checkpoint", str(checkpoint), "--openpi-addr", f"127.0.0.1:{port}")) as server:
+        server.openpi_port = port
+        policy = WebsocketClientPolicy(host="127.0.0.1", port=port)
+        meta = policy.get_server_metadata()
+        assert meta["state_names"] == STATE_NAMES and meta["state_keys"][0] == "observation/state"
+        out = policy.infer({"observation/image": frame, "observation/state": np.array([0, 0, 0.25, 0, -1], np.float32), "prompt": TASK})
+        assert out["actions"].shape == (1, 8)
+        with raw_connection(server) as ws:
+            for state, expected in [(None, "state: is missing"), (np.zeros(3), "state: has 3 values"), (np.zeros(5, np.int64), "float32 or float64")]:
+                obs = {"observation/image": frame, "prompt": TASK}
+                if state is not None:
+                    obs["observation/state"] = state
+                ws.send(msgpack_numpy.packb(obs))
+                reply = ws.recv()
+                assert isinstance(reply, str) and expected in reply, (expected, reply)
