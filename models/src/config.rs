@@ -79,6 +79,22 @@ impl ArchConfig {
         }
     }
 
+    /// A model small enough to train a few steps in a unit test: 24 px frames
+    /// in 16 patches, width 32, one layer of each kind.
+    pub fn micro(vocab_size: usize) -> Self {
+        Self {
+            image_size: 24,
+            patch_size: 6,
+            width: 32,
+            heads: 2,
+            mlp_dim: 64,
+            vit_layers: 1,
+            encoder_layers: 1,
+            decoder_layers: 1,
+            ..Self::tiny(vocab_size)
+        }
+    }
+
     pub fn by_name(preset: &str, vocab_size: usize) -> Option<Self> {
         match preset {
             "tiny" => Some(Self::tiny(vocab_size)),

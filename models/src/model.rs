@@ -983,16 +983,8 @@ mod tests {
 
     fn model_reading_state(dim: usize) -> RthModel {
         let cfg = ArchConfig {
-            image_size: 24,
-            patch_size: 6,
-            width: 32,
-            heads: 2,
-            mlp_dim: 64,
-            vit_layers: 1,
-            encoder_layers: 1,
-            decoder_layers: 1,
             state_dim: dim,
-            ..ArchConfig::tiny(300)
+            ..ArchConfig::micro(300)
         };
         let weights = seeded_weights(&cfg, 3).unwrap();
         let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);

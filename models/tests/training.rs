@@ -13,17 +13,9 @@ use rth_models::{ArchConfig, PrefillItem, RthModel};
 fn small_trainable_model(max_prompt_len: usize) -> (PolicyTokenizer, ArchConfig, VarMap, RthModel) {
     let tokenizer = PolicyTokenizer::from_bytes(build_tokenizer_json(256).as_bytes(), 256).unwrap();
     let cfg = ArchConfig {
-        image_size: 24,
-        patch_size: 6,
-        width: 32,
-        heads: 2,
-        mlp_dim: 64,
-        vit_layers: 1,
-        encoder_layers: 1,
-        decoder_layers: 1,
         max_prompt_len,
         max_decode_len: 4,
-        ..ArchConfig::tiny(tokenizer.vocab_size())
+        ..ArchConfig::micro(tokenizer.vocab_size())
     };
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);

@@ -188,12 +188,13 @@ impl ServerConfig {
 
     /// How the openpi endpoint reads observations.
     pub fn openpi(&self) -> anyhow::Result<crate::openpi::OpenpiConfig> {
-        let image: Vec<String> = self
-            .openpi_image_key
-            .iter()
-            .map(|k| k.trim().to_string())
-            .filter(|k| !k.is_empty())
-            .collect();
+        let keys = |list: &[String]| -> Vec<String> {
+            list.iter()
+                .map(|k| k.trim().to_string())
+                .filter(|k| !k.is_empty())
+                .collect()
+        };
+        let image = keys(&self.openpi_image_key);
         anyhow::ensure!(
             !image.is_empty(),
             "--openpi-image-key: name at least one key"
@@ -212,12 +213,7 @@ impl ServerConfig {
             keys: crate::openpi::codec::ObservationKeys {
                 image,
                 prompt,
-                state: self
-                    .openpi_state_key
-                    .iter()
-                    .map(|k| k.trim().to_string())
-                    .filter(|k| !k.is_empty())
-                    .collect(),
+                state: keys(&self.openpi_state_key),
             },
             mode,
         })
