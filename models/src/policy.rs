@@ -121,7 +121,7 @@ impl Policy {
         }
         if state.len() != dim {
             return Err(ModelError::InvalidFrame(format!(
-                "robot state has {} values; the model reads {dim}: {}",
+                "has {} values; the model reads {dim}: {}",
                 state.len(),
                 self.config.state_names.join(", ")
             )));
@@ -129,7 +129,7 @@ impl Policy {
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
             let name = &self.config.state_names[i];
             return Err(ModelError::InvalidFrame(format!(
-                "robot state value {i} ({name}) is not a finite number"
+                "value {i} ({name}) is not a finite number"
             )));
         }
         Ok(())

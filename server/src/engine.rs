@@ -298,16 +298,6 @@ impl Engine {
     }
 }
 
-/// A frame's state as [`Policy::encode_pixels`] takes it: none for a
-/// pixels-only model, which ignores what a client sent.
-fn states_of(policy: &Policy, state: Vec<f32>) -> Vec<Vec<f32>> {
-    if policy.reads_state() {
-        vec![state]
-    } else {
-        vec![]
-    }
-}
-
 /// A next-step motion that waits to join the decode batch.
 struct DeferredMotion {
     image: Arc<ImageState>,
@@ -540,10 +530,7 @@ impl Worker {
             return;
         }
         let pixels: Vec<Tensor> = frames.iter().map(|(j, _, _)| j.pixels.clone()).collect();
-        let states: Vec<Vec<f32>> = frames
-            .iter()
-            .flat_map(|(j, _, _)| states_of(&self.policy, j.state.clone()))
-            .collect();
+        let states: Vec<Vec<f32>> = frames.iter().map(|(j, _, _)| j.state.clone()).collect();
         let admitted = Instant::now();
         let images = match self.policy.encode_pixels(&pixels, &states) {
             Ok(images) => images,
@@ -820,7 +807,7 @@ impl Worker {
     fn run_beam(&mut self, beam: BeamJob) {
         let result = self
             .policy
-            .encode_pixels(&[beam.pixels], &states_of(&self.policy, beam.state))
+            .encode_pixels(&[beam.pixels], &[beam.state])
             .and_then(|images| {
                 self.policy
                     .top_motions(&images[0], &beam.task, beam.beam_width, beam.top_k)

@@ -229,18 +229,9 @@ pub fn check_state(policy: &Policy, state: &[f32]) -> Result<(), ServeError> {
             format!("value {i} is not a finite number"),
         ));
     }
-    let dim = policy.config.architecture.state_dim;
-    if dim > 0 && state.len() != dim {
-        return Err(ServeError::invalid(
-            "state",
-            format!(
-                "has {} values; the model reads {dim}: {}",
-                state.len(),
-                policy.config.state_names.join(", ")
-            ),
-        ));
-    }
-    Ok(())
+    policy
+        .check_state(state)
+        .map_err(|e| ServeError::from_model("state", e))
 }
 
 pub fn check_step_index(index: u64) -> Result<(), ServeError> {
