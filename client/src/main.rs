@@ -48,6 +48,10 @@ enum Command {
         task: String,
         #[arg(long)]
         frames: PathBuf,
+        /// The robot state of each frame: one comma-separated line per frame,
+        /// in name order, for a model that reads one.
+        #[arg(long)]
+        states: Option<PathBuf>,
         #[arg(long, default_value = "async")]
         mode: String,
     },
@@ -131,6 +135,36 @@ fn read(path: &PathBuf) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("reading {}", path.display()))
 }
 
+/// One robot state per non-empty line of `path`, for `frames` frames.
+fn read_states(path: &PathBuf, frames: usize) -> Result<Vec<Vec<f32>>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let states = text
+        .lines()
+        .enumerate()
+        .filter(|(_, line)| !line.trim().is_empty())
+        .map(|(i, line)| {
+            line.split(',')
+                .map(|v| v.trim().parse::<f32>())
+                .collect::<Result<Vec<f32>, _>>()
+                .with_context(|| {
+                    format!(
+                        "{} line {}: not comma-separated numbers",
+                        path.display(),
+                        i + 1
+                    )
+                })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(
+        states.len() == frames,
+        "{}: {} states for {frames} frames",
+        path.display(),
+        states.len()
+    );
+    Ok(states)
+}
+
 #[tokio::main]
 async fn main() -> Result<()> {
     let cli = Cli::parse();
@@ -156,6 +190,7 @@ async fn main() -> Result<()> {
             session,
             task,
             frames,
+            states,
             mode: m,
         } => {
             let mut paths: Vec<PathBuf> = std::fs::read_dir(&frames)
@@ -175,11 +210,17 @@ async fn main() -> Result<()> {
                 frames.display()
             );
             let mode = mode(&m)?;
+            let mut states = match &states {
+                Some(file) => read_states(file, paths.len())?,
+                None => vec![],
+            }
+            .into_iter();
             let steps = paths
                 .iter()
                 .map(|p| {
                     let mut a = StepArgs::new(&session, &task, read(p)?);
                     a.mode = mode;
+                    a.state = states.next().unwrap_or_default();
                     Ok(a)
                 })
                 .collect::<Result<Vec<_>>>()?;

@@ -7,6 +7,17 @@ use rth_server::config::ServerConfig;
 
 const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
 
+/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw,
+/// gripper), which the embedded checkpoint reads beside each frame.
+const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
+
+fn home_step(session: &str) -> StepArgs {
+    StepArgs {
+        state: HOME_STATE.to_vec(),
+        ..StepArgs::new(session, "pick the red cube", FRAME.to_vec())
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn client_round_trips() {
     let dir = tempfile::tempdir().unwrap();
@@ -18,10 +29,7 @@ async fn client_round_trips() {
         .await
         .unwrap();
     assert_eq!(c.model().await.unwrap().trained, Some(true));
-    let r = c
-        .step(StepArgs::new("cli", "pick the red cube", FRAME.to_vec()))
-        .await
-        .unwrap();
+    let r = c.step(home_step("cli")).await.unwrap();
     assert_eq!((r.step_index, r.action.len()), (0, 8));
     let set = c
         .set_correction("cli", "move arm up", 1, 0.0)
@@ -30,7 +38,7 @@ async fn client_round_trips() {
     assert!(set.active);
     let mut watch = c.watch("cli").await.unwrap();
     assert!(watch.message().await.unwrap().unwrap().snapshot);
-    let steps = vec![StepArgs::new("cli", "pick the red cube", FRAME.to_vec()); 2];
+    let steps = vec![home_step("cli"); 2];
     let mut responses = c
         .stream_steps("cli", tokio_stream::iter(steps))
         .await
@@ -51,7 +59,7 @@ async fn client_round_trips() {
         .unwrap();
     assert_eq!(labels, vec!["move arm right"]);
     assert_eq!(
-        c.query_motions(FRAME.to_vec(), vec![], "pick the red cube", 2)
+        c.query_motions(FRAME.to_vec(), HOME_STATE.to_vec(), "pick the red cube", 2)
             .await
             .unwrap()
             .len(),
@@ -74,7 +82,7 @@ async fn a_session_and_its_correction_continue_on_another_replica() {
     }
     let endpoint = |i: usize| format!("http://{}", replicas[i].grpc_addr);
     let mut first = Client::connect(&endpoint(0), None).await.unwrap();
-    let step = || StepArgs::new("moving", "pick the red cube", FRAME.to_vec());
+    let step = || home_step("moving");
     first.step(step()).await.unwrap();
     first
         .set_correction("moving", "move arm up", 3, 0.0)
@@ -126,4 +134,52 @@ async fn a_session_and_its_correction_continue_on_another_replica() {
     for server in replicas {
         server.shutdown().await;
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cli_streams_an_episode_with_its_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = rth_server::start(ServerConfig::for_tests(dir.path().join("c.rthc")))
+        .await
+        .unwrap();
+    server.wait_ready(Duration::from_secs(60)).await.unwrap();
+    let episode = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/tests/fixtures/episode-pick-seed0");
+    let stream = |states: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_rth-client"))
+            .args(["--server", &format!("http://{}", server.grpc_addr)])
+            .args([
+                "stream",
+                "--session",
+                "cli-episode",
+                "--task",
+                "pick the red cube",
+            ])
+            .arg("--frames")
+            .arg(&episode)
+            .arg("--states")
+            .arg(states)
+            .output()
+            .unwrap()
+    };
+    let out = tokio::task::block_in_place(|| stream(&episode.join("states.csv")));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let replies: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(replies.len(), 11, "one reply per frame");
+    assert_eq!(replies[10]["step_index"], 10);
+
+    let short = dir.path().join("short.csv");
+    std::fs::write(&short, "0,0,0.25,0,-1\n").unwrap();
+    let out = tokio::task::block_in_place(|| stream(&short));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 states for 11 frames"));
+    server.shutdown().await;
 }

@@ -68,7 +68,9 @@ fn pixels(policy: &Policy, n: usize) -> Vec<Tensor> {
 }
 
 fn step(policy: &Policy, frames: &[Tensor], mode: StepMode) {
-    let images = policy.encode_pixels(frames, &[]).unwrap();
+    let images = policy
+        .encode_pixels(frames, &policy.zero_states(frames.len()))
+        .unwrap();
     let inputs: Vec<StepInput> = images
         .iter()
         .map(|image| StepInput {
@@ -115,7 +117,9 @@ fn decode_all(
 /// the next-step motions have finished too.
 fn async_step_latency(policy: &Policy, frames: &[Tensor], action_first: bool) -> [Duration; 2] {
     let start = Instant::now();
-    let images = policy.encode_pixels(frames, &[]).unwrap();
+    let images = policy
+        .encode_pixels(frames, &policy.zero_states(frames.len()))
+        .unwrap();
     let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let motion = policy.motion_prompt(TASK).unwrap();
     fn over<'a>(images: &'a [Arc<ImageState>], prompt: &'a [u32]) -> Vec<PrefillItem<'a>> {
@@ -161,7 +165,9 @@ fn timed(f: impl FnOnce()) -> Duration {
 /// Async without sharing: each query encodes its own copy of the frame.
 fn async_unshared(policy: &Policy, frames: &[Tensor]) {
     let doubled: Vec<Tensor> = frames.iter().flat_map(|f| [f.clone(), f.clone()]).collect();
-    let images = policy.encode_pixels(&doubled, &[]).unwrap();
+    let images = policy
+        .encode_pixels(&doubled, &policy.zero_states(doubled.len()))
+        .unwrap();
     let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let motion = policy.motion_prompt(TASK).unwrap();
     let queries: Vec<(QueryKind, &Arc<ImageState>, Vec<u32>)> = images
@@ -262,7 +268,9 @@ fn main() {
                 });
             }
             motion_tokens = {
-                let image = policy.encode_pixels(&pixels(&policy, 1), &[]).unwrap();
+                let image = policy
+                    .encode_pixels(&pixels(&policy, 1), &policy.zero_states(1))
+                    .unwrap();
                 let q = vec![(QueryKind::Motion, &image[0], motion_prompt.clone())];
                 policy.run_queries(&q).unwrap()[0].tokens.len()
             };

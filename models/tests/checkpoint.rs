@@ -200,6 +200,8 @@ fn configs_that_contradict_the_weights_or_tokenizer_are_rejected() {
 struct RecordedAnswers {
     image: String,
     task: String,
+    /// The robot state beside the frame (both shipped checkpoints read one).
+    state: Vec<f32>,
     motion: String,
     rth_action_tokens: Vec<u32>,
     rth_predicted_motion: String,
@@ -228,7 +230,12 @@ fn the_shipped_checkpoints_are_trained_and_still_give_their_recorded_answers() {
         let run = policy.config.training_run.as_ref().unwrap();
         assert_eq!(run.objective, objective);
         assert!(run.command.contains("rth-models train"), "{}", run.command);
-        let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
+        let images = policy
+            .encode_frames(
+                &[Frame::Encoded(&png)],
+                std::slice::from_ref(&recorded.state),
+            )
+            .unwrap();
         let input = StepInput {
             image: &images[0],
             task: &recorded.task,

@@ -23,6 +23,9 @@ use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
 
+/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
+/// which the embedded checkpoint reads beside each frame.
+const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
 const CLOSED_LOOP: [usize; 4] = [1, 4, 16, 64];
 const PACED_ROBOTS: [usize; 2] = [8, 16];
 const PACED_PERIOD: Duration = Duration::from_millis(100);
@@ -88,6 +91,7 @@ async fn drive(
                         image: Some(pb::frame::Image::Encoded(FRAME.to_vec())),
                     }),
                     mode: mode as i32,
+                    state: HOME_STATE.to_vec(),
                     ..Default::default()
                 };
                 let t = Instant::now();

@@ -11,7 +11,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
 mod common;
-use common::TestServer;
+use common::{TestServer, HOME_STATE};
 
 /// Writes `bytes` one at a time, `gap` apart, until the peer closes; then
 /// keeps the writing side open (dropping it would send a FIN).
@@ -189,6 +189,7 @@ async fn keepalive_pings_hold_a_quiet_watch_open_past_the_idle_timeout() {
             image: Some(pb::frame::Image::Encoded(png(3))),
         }),
         mode: pb::QueryingMode::Flat as i32,
+        state: HOME_STATE.to_vec(),
         ..Default::default()
     };
     c.step(step.clone()).await.unwrap();

@@ -11,6 +11,10 @@ use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 
 /// Two free loopback ports (bound, then released for the server to take).
+/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
+/// which the embedded checkpoint reads beside each frame.
+const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
+
 fn free_addrs() -> (SocketAddr, SocketAddr) {
     let a = TcpListener::bind("127.0.0.1:0").unwrap();
     let b = TcpListener::bind("127.0.0.1:0").unwrap();
@@ -120,6 +124,7 @@ fn step(session: &str) -> pb::StepRequest {
             image: Some(pb::frame::Image::Encoded(png())),
         }),
         mode: pb::QueryingMode::Async as i32,
+        state: HOME_STATE.to_vec(),
         ..Default::default()
     }
 }

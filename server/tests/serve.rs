@@ -9,7 +9,7 @@ use rth_proto::v1 as pb;
 use tonic::Code;
 
 mod common;
-use common::TestServer;
+use common::{TestServer, HOME_STATE};
 
 fn png(w: u32, h: u32, shade: u8) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 ^ shade, y as u8, shade]));
@@ -27,6 +27,7 @@ fn step_req(session: &str, mode: pb::QueryingMode) -> pb::StepRequest {
             image: Some(pb::frame::Image::Encoded(png(64, 48, 3))),
         }),
         mode: mode as i32,
+        state: HOME_STATE.to_vec(),
         ..Default::default()
     }
 }
@@ -53,6 +54,10 @@ async fn grpc_step_stream_model_and_label() {
         "the embedded default checkpoint is the trained one"
     );
     assert_eq!(model.name, "rth-tabletop");
+    assert_eq!(
+        model.state_names,
+        ["hand_x", "hand_y", "hand_z", "hand_yaw", "gripper"]
+    );
     assert_eq!(model.action_space.len(), 8);
     let r = c
         .step(step_req("g1", pb::QueryingMode::Async))
@@ -97,7 +102,7 @@ async fn grpc_step_stream_model_and_label() {
             task: "pick the red cube".into(),
             top_k: 3,
             beam_width: 6,
-            ..Default::default()
+            state: HOME_STATE.to_vec(),
         })
         .await
         .unwrap()
@@ -379,6 +384,7 @@ async fn http_steps_corrections_and_info() {
             reqwest::multipart::Part::bytes(png(40, 40, 1)).file_name("f.png"),
         )
         .text("task", "pick the red cube")
+        .text("state", "0,0,0.25,0,-1")
         .text("mode", "sync");
     let r = http
         .post(t.url("/v1/sessions/h1/step"))
@@ -393,6 +399,7 @@ async fn http_steps_corrections_and_info() {
 
     let json = serde_json::json!({
         "task": "pick the red cube",
+        "state": HOME_STATE,
         "image_base64": base64::engine::general_purpose::STANDARD.encode(png(40, 40, 2)),
     });
     let r = http
@@ -406,6 +413,7 @@ async fn http_steps_corrections_and_info() {
     assert_eq!(body["step_index"], 1);
     let raw = serde_json::json!({
         "task": "pick the red cube",
+        "state": HOME_STATE,
         "raw": { "rgb8_base64": base64::engine::general_purpose::STANDARD.encode(vec![7u8; 8 * 6 * 3]), "width": 8, "height": 6 },
     });
     assert_eq!(
@@ -540,6 +548,9 @@ async fn bad_inputs_get_clear_errors_and_the_server_keeps_serving() {
             "period",
         ),
         (with(&|r| r.session_id = "bad id!".into()), "session_id"),
+        (with(&|r| r.state.clear()), "state"),
+        (with(&|r| r.state.truncate(3)), "state"),
+        (with(&|r| r.state[2] = f32::NAN), "state"),
     ];
     for (req, field) in cases {
         let err = c.step(req).await.unwrap_err();
@@ -665,6 +676,7 @@ async fn overload_and_expired_deadlines_are_refused_and_counted() {
     let http = reqwest::Client::new();
     let json = serde_json::json!({
         "task": "pick the red cube",
+        "state": HOME_STATE,
         "image_base64": base64::engine::general_purpose::STANDARD.encode(png(16, 16, 0)),
     });
     let r = http

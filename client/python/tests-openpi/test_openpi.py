@@ -21,7 +21,7 @@ from openpi_client.runtime.agents import policy_agent
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from rth_client.gym_env import TabletopGymEnv
-from rth_client.sim import TabletopEnv
+from rth_client.sim import HOME_STATE, TabletopEnv
 from rth_client.testing import free_port, running_server
 
 TASK = "pick the red cube"
@@ -55,7 +55,7 @@ def test_metadata_and_async_steps_through_websocket_client_policy(server, frame)
     assert meta["server"] == "rth" and meta["trained"] is True
     assert meta["action_dim"] == 8 and meta["action_horizon"] == 1
     assert meta["action_names"][0] == "terminate" and meta["image_keys"][0] == "observation/image"
-    obs = {"observation/image": frame, "observation/state": np.zeros(5), "prompt": TASK}
+    obs = {"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK}
     first = policy.infer(obs)
     second = policy.infer(obs)
     assert first["actions"].dtype == np.float32 and first["actions"].shape == (1, 8)
@@ -70,16 +70,16 @@ def test_metadata_and_async_steps_through_websocket_client_policy(server, frame)
 def test_flat_mode_and_the_http_path(server, frame):
     host = server.http_url.replace("http://", "ws://") + "/v1/openpi"
     policy = WebsocketClientPolicy(host=host)
-    out = policy.infer({"observation/image": frame, "prompt": TASK, "mode": "flat"})
+    out = policy.infer({"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK, "mode": "flat"})
     assert out["mode"] == "flat" and out["motion_used"] == "" and out["actions"].shape == (1, 8)
     # A CHW image (openpi's ALOHA layout) under another default key works too.
-    out = policy.infer({"image": np.ascontiguousarray(frame.transpose(2, 0, 1)), "prompt": TASK})
+    out = policy.infer({"image": np.ascontiguousarray(frame.transpose(2, 0, 1)), "state": HOME_STATE, "prompt": TASK})
     assert out["mode"] == "async" and out["motion_used"]
 
 
 def test_a_new_episode_id_starts_the_session_over(server, frame):
     policy = WebsocketClientPolicy(host="127.0.0.1", port=server.openpi_port)
-    obs = {"observation/image": frame, "prompt": TASK, "episode_id": "ep-a"}
+    obs = {"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK, "episode_id": "ep-a"}
     assert [policy.infer(obs)["step_index"] for _ in range(3)] == [0, 1, 2]
     obs["episode_id"] = "ep-b"
     assert policy.infer(obs)["step_index"] == 0
@@ -89,7 +89,7 @@ def test_corrections_apply_to_openpi_sessions(server, frame):
     policy = WebsocketClientPolicy(host="127.0.0.1", port=server.openpi_port)
     session = policy.get_server_metadata()["session_id"]
     http_json(server, "PUT", f"/v1/sessions/{session}/correction", {"motion": "move arm left", "expire_after_steps": 1})
-    out = policy.infer({"observation/image": frame, "prompt": TASK})
+    out = policy.infer({"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK})
     assert out["correction_active"] is True and out["motion_used"] == "move arm left"
     assert http_json(server, "GET", f"/v1/sessions/{session}")["step_index"] == 1
 
@@ -166,14 +166,14 @@ def send_bad_observations(ws, frame):
         ({"observation/image": frame, "prompt": ""}, "task"),
     ]
     for obs, expected in cases:
-        ws.send(msgpack_numpy.packb(obs))
+        ws.send(msgpack_numpy.packb({"observation/state": HOME_STATE, **obs}))
         reply = ws.recv()
         assert isinstance(reply, str) and expected in reply, (expected, reply)
     ws.send(b"\xc1 not msgpack")
     assert "msgpack" in ws.recv()
     ws.send("a text frame")
     assert "binary" in ws.recv()
-    ws.send(msgpack_numpy.packb({"observation/image": frame, "prompt": TASK}))
+    ws.send(msgpack_numpy.packb({"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK}))
     reply = msgpack_numpy.unpackb(ws.recv())
     assert reply["actions"].shape == (1, 8)
 
@@ -200,7 +200,7 @@ def test_a_50_mb_frame_closes_the_connection_with_1009_and_the_server_goes_on(se
         assert closed.value.rcvd.code == 1009 and "bytes a message" in closed.value.rcvd.reason
     assert payload_too_large_count(server) == before + 1
     policy = WebsocketClientPolicy(host="127.0.0.1", port=server.openpi_port)
-    assert policy.infer({"observation/image": frame, "prompt": TASK})["actions"].shape == (1, 8)
+    assert policy.infer({"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK})["actions"].shape == (1, 8)
     assert metric(server, "rth_openpi_connections") >= 1
 
 
@@ -212,7 +212,7 @@ def test_api_keys_as_openpi_sends_them(tmp_path, frame):
             WebsocketClientPolicy(host="127.0.0.1", port=port)
         assert refused.value.response.status_code == 401
         policy = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key="s3cret")
-        assert policy.infer({"observation/image": frame, "prompt": TASK})["actions"].shape == (1, 8)
+        assert policy.infer({"observation/image": frame, "observation/state": HOME_STATE, "prompt": TASK})["actions"].shape == (1, 8)
 
 
 def test_a_checkpoint_that_reads_the_robot_state_gets_observation_state(tmp_path, frame):

@@ -83,6 +83,8 @@ fn axes<'a, 'b>(
         chart
             .configure_mesh()
             .x_desc("step")
+            .x_labels(6)
+            .x_label_formatter(&|x| format!("{x:.0}"))
             .draw()
             .map_err(plot_err)?;
     }

@@ -7,6 +7,10 @@ use rth_server::config::ServerConfig;
 use rth_server::RunningServer;
 use tonic::transport::Channel;
 
+/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
+/// which the embedded checkpoint reads beside each frame.
+pub const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
+
 pub struct TestServer {
     pub server: RunningServer,
     /// Holds the corrections file; removed when the server is dropped.
