@@ -458,7 +458,9 @@ impl StateToken {
 /// one object's colour; the decoder then gets where it is as numbers, to the
 /// pixel, instead of having to find a patch by attention.
 struct KeypointToken {
-    scores: Linear,
+    /// `[3, K]` colour weights and `[K]` biases of the per-pixel scores.
+    score_weight: Tensor,
+    score_bias: Tensor,
     embed: Linear,
     /// `[S·S, 2]` pixel centres, row-major, x then y.
     grid: Tensor,
@@ -486,10 +488,8 @@ impl KeypointToken {
             stdev: KEYPOINT_SCORE_INIT_STD,
         };
         Ok(Some(Self {
-            scores: Linear::from_weights(
-                scores_vb.get_with_hints((3, k), "weight", init)?,
-                scores_vb.get_with_hints(k, "bias", candle_nn::Init::Const(0.0))?,
-            ),
+            score_weight: scores_vb.get_with_hints((3, k), "weight", init)?,
+            score_bias: scores_vb.get_with_hints(k, "bias", candle_nn::Init::Const(0.0))?,
             embed: Linear::new(vit_vb.pp("keypoint_embed"), 2 * k, cfg.width)?,
             grid: Tensor::from_vec(grid, (s * s, 2), vit_vb.device())?,
         }))
@@ -498,13 +498,19 @@ impl KeypointToken {
     /// Centred pixels `[B, 3, S, S]` → keypoint coordinates `[B, K, 2]`.
     fn coordinates(&self, pixels: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
         let (b, c, h, w) = pixels.dims4()?;
-        let rgb = pixels.reshape((b, c, h * w))?.transpose(1, 2)?; // [B, S·S, 3]
-                                                                   // [B, K, S·S]: each keypoint's distribution over the pixels.
-        let weights = softmax_last_dim(
-            &self.scores.forward(&rgb.contiguous()?)?.transpose(1, 2)?,
-            kernels,
-        )?;
-        weights.broadcast_matmul(&self.grid)
+        let k = self.score_bias.dim(0)?;
+        // [K, 3] × [B, 3, S·S] → [B, K, S·S], contiguous: scoring in this
+        // layout needs no transposed copy of the pixels or of the scores.
+        let scores = self
+            .score_weight
+            .t()?
+            .broadcast_matmul(&pixels.reshape((b, c, h * w))?)?
+            .broadcast_add(&self.score_bias.reshape((k, 1))?)?;
+        // Each keypoint's distribution over the pixels, then its expected position.
+        softmax_last_dim(&scores, kernels)?
+            .reshape((b * k, h * w))?
+            .matmul(&self.grid)?
+            .reshape((b, k, 2))
     }
 
     /// Centred pixels `[B, 3, S, S]` → `[B, 1, width]`.

@@ -34,11 +34,6 @@ impl Linear {
         Ok(Self { weight, bias })
     }
 
-    /// From a `[in, out]` weight and an `[out]` bias.
-    pub fn from_weights(weight: Tensor, bias: Tensor) -> Self {
-        Self { weight, bias }
-    }
-
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();
         let fan_in = dims[dims.len() - 1];
