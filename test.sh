@@ -14,8 +14,8 @@ if ! cargo fmt --version >/dev/null 2>&1 || ! cargo clippy --version >/dev/null 
 fi
 
 # Headless MuJoCo rendering needs EGL and Mesa; the deploy tests run a real
-# Prometheus and nginx (Debian packages).
-DEBIAN_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 prometheus nginx"
+# Prometheus and nginx (Debian packages); the TLS tests run curl.
+DEBIAN_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 prometheus nginx curl"
 missing=""
 for p in $DEBIAN_PACKAGES; do
   dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"

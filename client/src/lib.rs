@@ -16,7 +16,7 @@ use std::time::Duration;
 use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use tonic::metadata::MetadataValue;
-use tonic::transport::Channel;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
 use tonic::{Request, Status, Streaming};
 
 pub use rth_proto::v1::{AsyncState, CorrectionState, QueryingMode, StepResponse};
@@ -124,6 +124,26 @@ impl StepStream {
     }
 }
 
+/// TLS for [`Client::connect_with`]: the CA that signed the server's
+/// certificate, and this client's certificate for a server that checks them.
+#[derive(Debug, Clone)]
+pub struct TlsOptions {
+    /// PEM of the CA certificate(s).
+    pub ca_pem: Vec<u8>,
+    /// PEM of this client's certificate chain and of its private key.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl TlsOptions {
+    fn config(self) -> ClientTlsConfig {
+        let config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(self.ca_pem));
+        match self.identity {
+            Some((cert, key)) => config.identity(Identity::from_pem(cert, key)),
+            None => config,
+        }
+    }
+}
+
 /// A connected client; cheap to clone.
 ///
 /// Every call about a session carries its id in the `x-rth-session` header, and
@@ -140,7 +160,20 @@ pub struct Client {
 impl Client {
     /// Connects to `endpoint` (e.g. `http://127.0.0.1:50051`), with an optional bearer token.
     pub async fn connect(endpoint: &str, token: Option<&str>) -> anyhow::Result<Self> {
-        let inner = PolicyClient::connect(endpoint.to_string()).await?;
+        Self::connect_with(endpoint, token, None).await
+    }
+
+    /// Connects over TLS when `tls` is given (`endpoint` then `https://...`).
+    pub async fn connect_with(
+        endpoint: &str,
+        token: Option<&str>,
+        tls: Option<TlsOptions>,
+    ) -> anyhow::Result<Self> {
+        let mut channel = Channel::from_shared(endpoint.to_string())?;
+        if let Some(tls) = tls {
+            channel = channel.tls_config(tls.config())?;
+        }
+        let inner = PolicyClient::new(channel.connect().await?);
         let token = token
             .map(|t| format!("Bearer {t}").parse())
             .transpose()

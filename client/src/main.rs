@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use rth_client::{Client, QueryingMode, StepArgs, StepResponse};
+use rth_client::{Client, QueryingMode, StepArgs, StepResponse, TlsOptions};
 use serde_json::{json, Value};
 
 #[derive(Parser)]
@@ -16,6 +16,17 @@ struct Cli {
     /// Bearer token, when the server requires one.
     #[arg(long, env = "RTH_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM of the CA that signed the server's certificate: connect over TLS
+    /// (`--server https://...`).
+    #[arg(long, env = "RTH_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// With --tls-ca: this client's certificate (PEM), for a server started
+    /// with --tls-client-ca.
+    #[arg(long, env = "RTH_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "RTH_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -168,7 +179,18 @@ fn read_states(path: &PathBuf, frames: usize) -> Result<Vec<Vec<f32>>> {
 #[tokio::main]
 async fn main() -> Result<()> {
     let cli = Cli::parse();
-    let mut client = Client::connect(&cli.server, cli.token.as_deref())
+    let tls = match (&cli.tls_ca, &cli.tls_cert, &cli.tls_key) {
+        (Some(ca), cert, key) => Some(TlsOptions {
+            ca_pem: read(ca)?,
+            identity: match (cert, key) {
+                (Some(cert), Some(key)) => Some((read(cert)?, read(key)?)),
+                _ => None,
+            },
+        }),
+        (None, None, None) => None,
+        (None, _, _) => anyhow::bail!("--tls-cert and --tls-key need --tls-ca (the server's CA)"),
+    };
+    let mut client = Client::connect_with(&cli.server, cli.token.as_deref(), tls)
         .await
         .with_context(|| format!("connecting to {}", cli.server))?;
     match cli.command {

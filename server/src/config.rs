@@ -103,6 +103,17 @@ pub struct ServerConfig {
     /// --auth-tokens-file or the environment variable.
     #[arg(long, env = "RTH_AUTH_TOKENS", hide_env_values = true)]
     pub auth_tokens: Option<String>,
+    /// Serve every listener over TLS with this certificate chain (PEM, leaf
+    /// first); needs --tls-key.
+    #[arg(long, env = "RTH_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "RTH_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// Require client certificates signed by a CA in this PEM file (mutual
+    /// TLS for robot fleets); needs --tls-cert.
+    #[arg(long, env = "RTH_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
     /// Also serve the openpi websocket protocol alone on this address, at the
     /// root path where openpi clients connect (it is always at `/v1/openpi`
     /// on the HTTP address).
@@ -217,6 +228,26 @@ impl ServerConfig {
             },
             mode,
         })
+    }
+
+    /// The TLS files, when TLS is on; the flags must come as a set.
+    pub fn tls_files(&self) -> anyhow::Result<Option<crate::tls::TlsFiles>> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Ok(Some(crate::tls::TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+                client_ca: self.tls_client_ca.clone(),
+            })),
+            (None, None) => {
+                anyhow::ensure!(
+                    self.tls_client_ca.is_none(),
+                    "--tls-client-ca: needs --tls-cert and --tls-key (client certificates are checked only over TLS)"
+                );
+                Ok(None)
+            }
+            (Some(_), None) => anyhow::bail!("--tls-cert: needs --tls-key"),
+            (None, Some(_)) => anyhow::bail!("--tls-key: needs --tls-cert"),
+        }
     }
 
     /// Settings for tests and embedding: loopback, ephemeral ports.

@@ -100,7 +100,7 @@ impl Acceptor {
                                 "too many connections: the server holds its limit of {} (--max-connections); retry later",
                                 self.gate.limits.max_connections
                             );
-                            tokio::spawn(refuse(tcp, self.protocol, message));
+                            tokio::spawn(refuse(tcp, self.protocol, Refusal::Overloaded, message));
                         }
                     }
                 }
@@ -152,13 +152,23 @@ fn is_peer_error(e: &io::Error) -> bool {
     )
 }
 
+/// Why a connection is turned away, which decides the status it gets.
+#[derive(Debug, Clone, Copy)]
+enum Refusal {
+    /// Over the connection cap: HTTP 503 with a retry hint, or GOAWAY
+    /// `ENHANCE_YOUR_CALM`.
+    Overloaded,
+    /// Plaintext to a TLS listener: HTTP 400, or GOAWAY `PROTOCOL_ERROR`.
+    PlaintextToTls,
+}
+
 /// Tells the peer why, then closes. Reads what the peer sent until it
 /// closes too (at most a second), so the kernel does not answer its unread
 /// bytes with a reset that would swallow the message.
-async fn refuse(mut tcp: TcpStream, protocol: Protocol, message: String) {
+async fn refuse(mut tcp: TcpStream, protocol: Protocol, why: Refusal, message: String) {
     let bytes = match protocol {
-        Protocol::Http => http_refusal(&message),
-        Protocol::Grpc => grpc_refusal(&message),
+        Protocol::Http => http_refusal(why, &message),
+        Protocol::Grpc => grpc_refusal(why, &message),
     };
     let _ = tokio::time::timeout(Duration::from_secs(1), async {
         tcp.write_all(&bytes).await?;
@@ -170,20 +180,27 @@ async fn refuse(mut tcp: TcpStream, protocol: Protocol, message: String) {
     .await;
 }
 
-fn http_refusal(message: &str) -> Vec<u8> {
+fn http_refusal(why: Refusal, message: &str) -> Vec<u8> {
+    let status = match why {
+        Refusal::Overloaded => "503 Service Unavailable\r\nretry-after: 1",
+        Refusal::PlaintextToTls => "400 Bad Request",
+    };
     format!(
-        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\nretry-after: 1\r\nconnection: close\r\ncontent-length: {}\r\n\r\n{message}\n",
+        "HTTP/1.1 {status}\r\ncontent-type: text/plain\r\nconnection: close\r\ncontent-length: {}\r\n\r\n{message}\n",
         message.len() + 1
     )
     .into_bytes()
 }
 
 /// An empty SETTINGS frame (the server's connection preface), then GOAWAY
-/// with last stream 0, error ENHANCE_YOUR_CALM and `message` as debug data.
-fn grpc_refusal(message: &str) -> Vec<u8> {
+/// with last stream 0, an error code for `why` and `message` as debug data.
+fn grpc_refusal(why: Refusal, message: &str) -> Vec<u8> {
     const SETTINGS: u8 = 0x4;
     const GOAWAY: u8 = 0x7;
-    const ENHANCE_YOUR_CALM: u32 = 0xb;
+    let code: u32 = match why {
+        Refusal::Overloaded => 0xb,     // ENHANCE_YOUR_CALM
+        Refusal::PlaintextToTls => 0x1, // PROTOCOL_ERROR
+    };
     let frame = |kind: u8, payload: &[u8]| {
         let len = payload.len() as u32;
         let mut f = len.to_be_bytes()[1..].to_vec();
@@ -192,7 +209,7 @@ fn grpc_refusal(message: &str) -> Vec<u8> {
         f
     };
     let mut goaway = 0u32.to_be_bytes().to_vec();
-    goaway.extend(ENHANCE_YOUR_CALM.to_be_bytes());
+    goaway.extend(code.to_be_bytes());
     goaway.extend_from_slice(message.as_bytes());
     let mut bytes = frame(SETTINGS, &[]);
     bytes.extend(frame(GOAWAY, &goaway));
@@ -302,6 +319,40 @@ impl Connection {
     pub fn local_addr(&self) -> io::Result<SocketAddr> {
         self.tcp.local_addr()
     }
+
+    /// The first byte the peer sends, without consuming it; the watchdog's
+    /// first-request deadline bounds the wait.
+    pub async fn first_byte(&self) -> io::Result<u8> {
+        let by = self
+            .watchdog
+            .first_request_by
+            .unwrap_or(self.watchdog.last_activity + self.watchdog.idle_timeout);
+        let mut byte = [0u8; 1];
+        match tokio::time::timeout_at(by, self.tcp.peek(&mut byte)).await {
+            Ok(Ok(0)) => Err(io::ErrorKind::UnexpectedEof.into()),
+            Ok(Ok(_)) => Ok(byte[0]),
+            Ok(Err(e)) => Err(e),
+            Err(_) => {
+                metrics::counter!(CONNECTIONS_CLOSED, "reason" => "no_request").increment(1);
+                Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    "no request within --first-request-timeout-secs of connecting",
+                ))
+            }
+        }
+    }
+
+    /// Tells a peer that spoke plaintext to a TLS listener to use TLS, and closes.
+    pub async fn refuse_plaintext(self, protocol: Protocol, message: String) {
+        refuse(self.tcp, protocol, Refusal::PlaintextToTls, message).await;
+    }
+
+    pub fn connect_info(&self) -> GrpcConnectInfo {
+        GrpcConnectInfo {
+            remote_addr: self.peer_addr().ok(),
+            first_request: self.first_request(),
+        }
+    }
 }
 
 impl AsyncRead for Connection {
@@ -366,24 +417,13 @@ pub struct GrpcConnectInfo {
     pub first_request: FirstRequest,
 }
 
-impl tonic::transport::server::Connected for Connection {
-    type ConnectInfo = GrpcConnectInfo;
-
-    fn connect_info(&self) -> Self::ConnectInfo {
-        GrpcConnectInfo {
-            remote_addr: self.peer_addr().ok(),
-            first_request: self.first_request(),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn grpc_refusal_is_a_settings_then_goaway_frame() {
-        let bytes = grpc_refusal("full");
+        let bytes = grpc_refusal(Refusal::Overloaded, "full");
         assert_eq!(&bytes[..9], &[0, 0, 0, 4, 0, 0, 0, 0, 0]);
         let goaway = &bytes[9..];
         assert_eq!(&goaway[..3], &[0, 0, 12], "length: 8 + 4 bytes of message");
@@ -395,7 +435,7 @@ mod tests {
 
     #[test]
     fn http_refusal_has_a_matching_content_length() {
-        let text = String::from_utf8(http_refusal("busy")).unwrap();
+        let text = String::from_utf8(http_refusal(Refusal::Overloaded, "busy")).unwrap();
         let (head, body) = text.split_once("\r\n\r\n").unwrap();
         assert!(head.starts_with("HTTP/1.1 503 "));
         assert!(head.contains(&format!("content-length: {}", body.len())));

@@ -11,7 +11,8 @@ use hyper_util::server::conn::auto;
 use tokio::sync::watch;
 use tower::ServiceExt;
 
-use crate::connections::Acceptor;
+use crate::connections::{Acceptor, Protocol};
+use crate::tls::{self, Tls};
 
 /// Protocol-level limits shared by the HTTP and gRPC listeners.
 #[derive(Debug, Clone, Copy)]
@@ -38,6 +39,7 @@ pub fn serve(
     mut acceptor: Acceptor,
     router: axum::Router,
     limits: ProtocolLimits,
+    tls: Option<Tls>,
     stop: watch::Receiver<bool>,
 ) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
@@ -70,7 +72,16 @@ pub fn serve(
             let builder = builder.clone();
             let stop = stop.clone();
             let open = open_tx.subscribe();
+            let tls = tls.clone();
             tokio::spawn(async move {
+                let connection =
+                    match tls::establish(connection, tls.as_ref(), Protocol::Http).await {
+                        Ok(connection) => connection,
+                        Err(e) => {
+                            tracing::debug!("HTTP connection not established: {e}");
+                            return;
+                        }
+                    };
                 let served =
                     builder.serve_connection_with_upgrades(TokioIo::new(connection), service);
                 tokio::pin!(served);

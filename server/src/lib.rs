@@ -26,6 +26,7 @@ pub mod openpi;
 pub mod recorder;
 pub mod sessions;
 pub mod step;
+pub mod tls;
 pub mod validation;
 
 use std::net::SocketAddr;
@@ -41,10 +42,11 @@ use tokio::sync::watch;
 use crate::app::AppState;
 use crate::auth::Auth;
 use crate::config::ServerConfig;
-use crate::connections::{Acceptor, Connection, Gate, GrpcConnectInfo, Protocol};
+use crate::connections::{Acceptor, Gate, GrpcConnectInfo, Protocol};
 use crate::engine::{Engine, EngineConfig};
 use crate::recorder::CorrectionRecorder;
 use crate::sessions::SessionStore;
+use crate::tls::{Served, Tls};
 
 /// A running server: its bound addresses and a way to stop it.
 pub struct RunningServer {
@@ -198,8 +200,13 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     );
     let gate = Gate::new(config.connection_limits());
     let protocol = config.protocol_limits();
+    let tls = config
+        .tls_files()?
+        .map(|files| Tls::load(&files))
+        .transpose()?;
     let grpc_connections = accepted_stream(
         Acceptor::new(grpc_listener, gate.clone(), Protocol::Grpc, "grpc"),
+        tls.clone(),
         stop.clone(),
     );
     let grpc_stop = stop.clone();
@@ -223,11 +230,23 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let body_timeout = Duration::from_secs(config.body_read_timeout_secs);
     let router = http::router(app.clone(), metrics, openpi.clone(), body_timeout);
     let http = Acceptor::new(http_listener, gate.clone(), Protocol::Http, "http");
-    let mut tasks = vec![http_server::serve(http, router, protocol, stop.clone())];
+    let mut tasks = vec![http_server::serve(
+        http,
+        router,
+        protocol,
+        tls.clone(),
+        stop.clone(),
+    )];
     if let Some(listener) = openpi_listener {
         let router = http::openpi_root_router(app.clone(), openpi);
         let openpi = Acceptor::new(listener, gate, Protocol::Http, "openpi");
-        tasks.push(http_server::serve(openpi, router, protocol, stop.clone()));
+        tasks.push(http_server::serve(
+            openpi,
+            router,
+            protocol,
+            tls.clone(),
+            stop.clone(),
+        ));
     }
     // Health turns SERVING once the model has warmed up.
     health
@@ -280,11 +299,14 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     })
 }
 
-/// The connections `acceptor` admits, as the stream tonic serves, until stop.
+/// The connections `acceptor` admits, as the stream tonic serves, until
+/// stop. TLS handshakes run on tasks of their own, so a slow one holds up
+/// no other connection.
 fn accepted_stream(
     mut acceptor: Acceptor,
+    tls: Option<Tls>,
     stop: watch::Receiver<bool>,
-) -> tokio_stream::wrappers::ReceiverStream<std::io::Result<Connection>> {
+) -> tokio_stream::wrappers::ReceiverStream<std::io::Result<Served>> {
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     tokio::spawn(async move {
         loop {
@@ -292,9 +314,21 @@ fn accepted_stream(
                 admitted = acceptor.accept() => admitted,
                 _ = http_server::stopped(stop.clone()) => break,
             };
-            if tx.send(Ok(connection)).await.is_err() {
-                break;
-            }
+            let Some(tls) = tls.clone() else {
+                if tx.send(Ok(Served::Plain(connection))).await.is_err() {
+                    break;
+                }
+                continue;
+            };
+            let tx = tx.clone();
+            tokio::spawn(async move {
+                match tls::establish(connection, Some(&tls), Protocol::Grpc).await {
+                    Ok(served) => {
+                        let _ = tx.send(Ok(served)).await;
+                    }
+                    Err(e) => tracing::debug!("gRPC connection not established: {e}"),
+                }
+            });
         }
     });
     tokio_stream::wrappers::ReceiverStream::new(rx)

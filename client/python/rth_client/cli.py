@@ -33,6 +33,25 @@ def parser(description: str, epilog: str | None = None) -> argparse.ArgumentPars
     return ap
 
 
+def add_server_args(ap: argparse.ArgumentParser) -> None:
+    """--server, --token and the TLS files, as every tool that talks to a server takes them."""
+    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
+    ap.add_argument("--token", help="bearer token, if the server requires one")
+    ap.add_argument("--tls-ca", help="PEM file of the CA that signed the server's certificate: connect over TLS")
+    ap.add_argument("--tls-cert", help="with --tls-ca: this client's certificate (PEM), for a server started with --tls-client-ca")
+    ap.add_argument("--tls-key", help="the private key of --tls-cert (PEM)")
+
+
+def connect(args: argparse.Namespace, **kwargs):
+    """The RthClient that `add_server_args`' flags describe."""
+    from .client import RthClient, TlsFiles
+
+    if (args.tls_cert or args.tls_key) and not args.tls_ca:
+        raise UsageError("--tls-cert and --tls-key need --tls-ca (the server's CA)")
+    tls = TlsFiles(args.tls_ca, args.tls_cert, args.tls_key) if args.tls_ca else None
+    return RthClient(args.server, token=args.token, tls=tls, **kwargs)
+
+
 def one_line(error: BaseException) -> str | None:
     """The message for an ordinary mistake, or None when `error` looks like a bug."""
     if isinstance(error, grpc.RpcError) and hasattr(error, "code"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import grpc
 import numpy as np
@@ -95,6 +96,27 @@ def encode_frame(frame) -> "pb.Frame":
 SESSION_HEADER = "x-rth-session"
 
 
+@dataclass
+class TlsFiles:
+    """PEM files for a server started with --tls-cert: the CA that signed its
+    certificate, and, for one started with --tls-client-ca, this client's
+    certificate and key. `server_name` overrides the name checked against the
+    server's certificate (default: the target's host)."""
+
+    ca: str | Path
+    cert: str | Path | None = None
+    key: str | Path | None = None
+    server_name: str | None = None
+
+    def channel(self, target: str) -> grpc.Channel:
+        if (self.cert is None) != (self.key is None):
+            raise ValueError("TlsFiles: cert and key come together")
+        read = lambda p: None if p is None else Path(p).read_bytes()  # noqa: E731
+        credentials = grpc.ssl_channel_credentials(root_certificates=read(self.ca), private_key=read(self.key), certificate_chain=read(self.cert))
+        options = [("grpc.ssl_target_name_override", self.server_name)] if self.server_name else []
+        return grpc.secure_channel(target, credentials, options=options)
+
+
 class RthClient:
     """`RthClient("127.0.0.1:50051").step(frame, "pick the red cube", session_id="r1")`.
 
@@ -103,9 +125,9 @@ class RthClient:
     behind a load balancer a session that lands on another replica (its own died)
     continues where it was. A replica that already has the session ignores it."""
 
-    def __init__(self, target: str, token: str | None = None, timeout: float = 10.0):
+    def __init__(self, target: str, token: str | None = None, timeout: float = 10.0, tls: "TlsFiles | None" = None):
         self.target = target
-        self.channel = grpc.insecure_channel(target)
+        self.channel = tls.channel(target) if tls else grpc.insecure_channel(target)
         self.stub = pb_grpc.PolicyStub(self.channel)
         self.metadata = [("authorization", f"Bearer {token}")] if token else []
         self.timeout = timeout

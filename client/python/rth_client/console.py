@@ -23,7 +23,7 @@ import time
 
 import grpc
 
-from .cli import friendly_errors, parser
+from .cli import add_server_args, connect, friendly_errors, parser
 from .client import RthClient
 
 HOTKEYS = {
@@ -256,14 +256,13 @@ def run_ui(stdscr, client: RthClient, info, session_id: str, operator: Operator,
 @friendly_errors
 def main(argv=None) -> int:
     ap = parser("Watch a session and correct it in language.", epilog=HELP)
-    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
-    ap.add_argument("--token", help="bearer token, if the server requires one")
+    add_server_args(ap)
     ap.add_argument("--session", required=True, help="the session (robot) to attach to")
     ap.add_argument("--reask", type=float, default=3.0, help="seconds between 'keep this correction?' questions")
     args = ap.parse_args(argv)
     if not args.reask > 0:
         ap.error("--reask must be positive")
-    client = RthClient(args.server, token=args.token)
+    client = connect(args)
     try:
         info = client.model_info()
     except grpc.RpcError as e:

@@ -33,8 +33,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from .cli import friendly_errors, parser
-from .client import MODES, RthClient
+from .cli import add_server_args, connect, friendly_errors, parser
+from .client import MODES
 from .operator import ScriptedOperator
 from .run import run_episode
 from .sim import TASKS, TabletopEnv
@@ -118,8 +118,7 @@ def markdown(label: str, rows: list[dict]) -> str:
 @friendly_errors
 def main(argv=None) -> int:
     ap = parser("Closed-loop success rates of the served policy on the simulator's tasks.")
-    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
-    ap.add_argument("--token", help="bearer token, if the server requires one")
+    add_server_args(ap)
     ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
     ap.add_argument("--task", action="append", dest="tasks", choices=sorted(TASKS), help="a task (repeatable); default: all five")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
@@ -134,7 +133,7 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be at least 1")
 
-    client = RthClient(args.server, token=args.token)
+    client = connect(args)
     info = client.model_info()
     label = args.label or f"{info.name} ({args.mode}{', scripted corrections' if args.operator == 'scripted' else ''})"
     if not info.trained:

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .cli import friendly_errors, parser
+from .cli import add_server_args, connect, friendly_errors, parser
 from .client import MODES, RthClient
 from .session import StreamingSession
 from .sim import TASKS, TabletopEnv
@@ -146,8 +146,7 @@ class GifRecorder:
 @friendly_errors
 def main(argv=None) -> int:
     ap = parser("Run simulator episodes against a running rth server.")
-    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address (host:port)")
-    ap.add_argument("--token", help="bearer token, if the server requires one")
+    add_server_args(ap)
     ap.add_argument("--task", default="pick the red cube", choices=sorted(TASKS), help="the task to run")
     ap.add_argument("--episodes", type=int, default=3, help="episodes to run")
     ap.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
@@ -165,7 +164,7 @@ def main(argv=None) -> int:
     if args.gif and "{episode}" not in args.gif and args.episodes > 1:
         ap.error("--gif needs {episode} in the path when --episodes > 1")
 
-    client = RthClient(args.server, token=args.token)
+    client = connect(args)
     info = client.model_info()
     if not info.trained:
         print(f"note: checkpoint {info.name} is UNTRAINED; its actions are meaningless and episodes will fail", file=sys.stderr)

@@ -27,10 +27,11 @@ def server_binary() -> Path:
 
 
 @contextmanager
-def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeout: float = 60.0, token: str | None = None):
+def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeout: float = 60.0, token: str | None = None, tls=None):
     """Yields an RthClient connected to a fresh server (with `token`, for a server
-    started with --auth-tokens); `client.http_url` is its HTTP address,
-    `client.process` the server's Popen.
+    started with --auth-tokens; over TLS with `tls`, a `TlsFiles`, for one started
+    with --tls-cert); `client.http_url` is its HTTP address, `client.process` the
+    server's Popen.
     The server's log goes to workdir/server.log; corrections to workdir/corrections.rthc."""
     from .client import RthClient
 
@@ -39,8 +40,8 @@ def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeou
     args = [str(server_binary()), "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", f"127.0.0.1:{http_port}"]
     args += ["--corrections", str(Path(workdir) / "corrections.rthc"), *extra_args]
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
-    client = RthClient(f"127.0.0.1:{grpc_port}", token=token)
-    client.http_url = f"http://127.0.0.1:{http_port}"
+    client = RthClient(f"127.0.0.1:{grpc_port}", token=token, tls=tls)
+    client.http_url = f"{'https' if tls else 'http'}://127.0.0.1:{http_port}"
     client.process = proc
     try:
         deadline = time.time() + ready_timeout

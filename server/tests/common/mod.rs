@@ -29,6 +29,7 @@ impl TestServer {
         Self { server, dir }
     }
 
+    #[allow(dead_code)]
     pub async fn grpc(&self) -> PolicyClient<Channel> {
         PolicyClient::connect(format!("http://{}", self.server.grpc_addr))
             .await
