@@ -18,13 +18,19 @@ fn home_step(session: &str) -> StepArgs {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn client_round_trips() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = rth_server::start(ServerConfig::for_tests(dir.path().join("c.rthc")))
+/// A server on loopback with the embedded checkpoint, recording to `corrections`.
+async fn start_server(corrections: &std::path::Path) -> rth_server::RunningServer {
+    let server = rth_server::start(ServerConfig::for_tests(corrections.to_path_buf()))
         .await
         .unwrap();
     server.wait_ready(Duration::from_secs(60)).await.unwrap();
+    server
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(&dir.path().join("c.rthc")).await;
     let mut c = Client::connect(&format!("http://{}", server.grpc_addr), None)
         .await
         .unwrap();
@@ -74,11 +80,7 @@ async fn a_session_and_its_correction_continue_on_another_replica() {
     let dir = tempfile::tempdir().unwrap();
     let mut replicas = Vec::new();
     for name in ["a.rthc", "b.rthc"] {
-        let server = rth_server::start(ServerConfig::for_tests(dir.path().join(name)))
-            .await
-            .unwrap();
-        server.wait_ready(Duration::from_secs(60)).await.unwrap();
-        replicas.push(server);
+        replicas.push(start_server(&dir.path().join(name)).await);
     }
     let endpoint = |i: usize| format!("http://{}", replicas[i].grpc_addr);
     let mut first = Client::connect(&endpoint(0), None).await.unwrap();
@@ -139,10 +141,7 @@ async fn a_session_and_its_correction_continue_on_another_replica() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_cli_streams_an_episode_with_its_states() {
     let dir = tempfile::tempdir().unwrap();
-    let server = rth_server::start(ServerConfig::for_tests(dir.path().join("c.rthc")))
-        .await
-        .unwrap();
-    server.wait_ready(Duration::from_secs(60)).await.unwrap();
+    let server = start_server(&dir.path().join("c.rthc")).await;
     let episode = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../models/tests/fixtures/episode-pick-seed0");
     let stream = |states: &std::path::Path| {

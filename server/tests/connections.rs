@@ -64,17 +64,7 @@ async fn connections_beyond_the_cap_are_refused_with_the_reason_and_freed_slots_
     let body = wait_for_healthz(&t.url("/healthz"), 503).await;
     assert!(body.contains("--max-connections"), "{body}");
 
-    let refused = async {
-        let mut c =
-            pb::policy_client::PolicyClient::connect(format!("http://{}", t.server.grpc_addr))
-                .await
-                .map_err(|e| e.to_string())?;
-        c.get_model(pb::GetModelRequest {})
-            .await
-            .map(|_| ())
-            .map_err(|s| s.to_string())
-    };
-    let err = refused
+    let err = common::plaintext_get_model(t.server.grpc_addr)
         .await
         .expect_err("a gRPC client over the cap is refused");
     // tonic: RESOURCE_EXHAUSTED with the GOAWAY's debug data as its source, or,

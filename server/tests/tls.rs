@@ -141,18 +141,9 @@ async fn both_apis_serve_over_tls_and_plaintext_is_told_to_use_it() {
     let plain = reqwest::get(t.url("/healthz")).await.unwrap();
     assert_eq!(plain.status(), 400);
     assert!(plain.text().await.unwrap().contains("speaks TLS"));
-    let err = async {
-        let mut c =
-            pb::policy_client::PolicyClient::connect(format!("http://{}", t.server.grpc_addr))
-                .await
-                .map_err(|e| e.to_string())?;
-        c.get_model(pb::GetModelRequest {})
-            .await
-            .map(|_| ())
-            .map_err(|s| s.to_string())
-    }
-    .await
-    .expect_err("plaintext gRPC to a TLS port fails");
+    let err = common::plaintext_get_model(t.server.grpc_addr)
+        .await
+        .expect_err("plaintext gRPC to a TLS port fails");
     // The GOAWAY's debug data, or the close when tonic sees it first.
     assert!(
         err.contains("speaks TLS") || err.contains("connection closed"),

@@ -40,3 +40,16 @@ impl TestServer {
         format!("http://{}{}", self.server.http_addr, path)
     }
 }
+
+/// GetModel from a fresh plaintext gRPC client of `addr`, with either
+/// failure (connecting or the call) as text.
+#[allow(dead_code)]
+pub async fn plaintext_get_model(addr: std::net::SocketAddr) -> Result<(), String> {
+    let mut c = PolicyClient::connect(format!("http://{addr}"))
+        .await
+        .map_err(|e| e.to_string())?;
+    c.get_model(rth_proto::v1::GetModelRequest {})
+        .await
+        .map(|_| ())
+        .map_err(|s| s.to_string())
+}
