@@ -26,7 +26,8 @@ ENV RTH_GRPC_ADDR=0.0.0.0:50051 \
     RTH_HTTP_ADDR=0.0.0.0:8080 \
     RTH_CORRECTIONS=/var/lib/rth/corrections.rthc
 EXPOSE 50051 8080
+# With RTH_TLS_CERT set the port speaks TLS; a local check need not verify the certificate.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
-    CMD curl -fsS http://127.0.0.1:8080/healthz || exit 1
+    CMD curl -fsS http://127.0.0.1:8080/healthz || curl -fsSk https://127.0.0.1:8080/healthz || exit 1
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/rth-server"]
