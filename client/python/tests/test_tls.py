@@ -83,7 +83,9 @@ def test_grpcurl_and_curl_as_the_readme_shows(server, pki):
     plain = server.http_url.replace("https://", "http://")
     out = subprocess.run(["curl", "-s", "-w", "\n%{http_code}", f"{plain}/healthz"], capture_output=True, text=True, timeout=30)
     assert out.stdout.endswith("400") and "speaks TLS" in out.stdout
-    out = subprocess.run([GRPCURL, "-plaintext", f"127.0.0.1:{grpc_port(server)}", "list"], capture_output=True, text=True, timeout=30)
+    # grpc-go redials after the GOAWAY until its connect timeout; bound it.
+    plaintext = [GRPCURL, "-plaintext", "-connect-timeout", "3", "-max-time", "5", f"127.0.0.1:{grpc_port(server)}", "list"]
+    out = subprocess.run(plaintext, capture_output=True, text=True, timeout=60)
     assert out.returncode != 0
 
 
