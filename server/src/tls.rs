@@ -131,10 +131,6 @@ impl Served {
             Served::Tls(s) => s.get_ref().0,
         }
     }
-
-    pub fn first_request(&self) -> crate::connections::FirstRequest {
-        self.connection().first_request()
-    }
 }
 
 /// Completes the TLS handshake when `tls` is on. A peer that speaks
