@@ -44,32 +44,56 @@ fn percentile(values: &mut [f64], p: f64) -> f64 {
     values[((values.len() as f64 - 1.0) * p).round() as usize]
 }
 
-/// Steps/s and latencies (ms) of 16 closed-loop sessions for `secs`.
-async fn capacity(client: &PolicyClient<Channel>, secs: f64) -> (f64, Vec<f64>) {
+/// Admitted steps/s, their latencies (ms) and the refusals of 16 closed-loop
+/// sessions for `secs`; a refused session waits out the retry hint, as a
+/// client should.
+async fn capacity(client: &PolicyClient<Channel>, secs: f64) -> (f64, Vec<f64>, usize) {
     let until = Instant::now() + Duration::from_secs_f64(secs);
     let start = Instant::now();
     let tasks: Vec<_> = (0..16)
         .map(|s| {
             let mut c = client.clone();
             tokio::spawn(async move {
-                let mut out = Vec::new();
+                let (mut out, mut refused) = (Vec::new(), 0);
                 while Instant::now() < until {
                     let t = Instant::now();
-                    c.step(request(10_000 + s)).await.expect("step at capacity");
-                    out.push(t.elapsed().as_secs_f64() * 1e3);
+                    match c.step(request(10_000 + s)).await {
+                        Ok(_) => out.push(t.elapsed().as_secs_f64() * 1e3),
+                        Err(status) if status.code() == tonic::Code::ResourceExhausted => {
+                            refused += 1;
+                            tokio::time::sleep(Duration::from_millis(
+                                retry_hint(&status).unwrap_or(10),
+                            ))
+                            .await;
+                        }
+                        Err(status) => panic!("step at capacity: {status:?}"),
+                    }
                 }
-                out
+                (out, refused)
             })
         })
         .collect();
-    let mut latencies = Vec::new();
+    let (mut latencies, mut refused) = (Vec::new(), 0);
     for t in tasks {
-        latencies.extend(t.await.unwrap());
+        let (out, r) = t.await.unwrap();
+        latencies.extend(out);
+        refused += r;
     }
     (
         latencies.len() as f64 / start.elapsed().as_secs_f64(),
         latencies,
+        refused,
     )
+}
+
+fn retry_hint(status: &tonic::Status) -> Option<u64> {
+    status
+        .metadata()
+        .get("retry-after-ms")?
+        .to_str()
+        .ok()?
+        .parse()
+        .ok()
 }
 
 enum Outcome {
@@ -96,7 +120,7 @@ async fn main() {
         .into_inner();
 
     capacity(&client, 1.0).await; // warm-up
-    let (rate, mut at_capacity) = capacity(&client, 3.0).await;
+    let (rate, mut at_capacity, refused_at_capacity) = capacity(&client, 3.0).await;
     let cap_p50 = percentile(&mut at_capacity, 0.5);
     let cap_p99 = percentile(&mut at_capacity, 0.99);
 
@@ -135,11 +159,9 @@ async fn main() {
                         timings.queue_wait_ms,
                     )
                 }
-                Err(s) if s.code() == tonic::Code::ResourceExhausted => Outcome::Refused(
-                    s.metadata()
-                        .get("retry-after-ms")
-                        .and_then(|v| v.to_str().ok()?.parse().ok()),
-                ),
+                Err(s) if s.code() == tonic::Code::ResourceExhausted => {
+                    Outcome::Refused(retry_hint(&s))
+                }
                 Err(s) => Outcome::Failed(s.code()),
             }
         }));
@@ -195,8 +217,9 @@ async fn main() {
     println!("| phase | offered steps/s | sent | admitted | refused | other errors | admitted p50 ms | admitted p99 ms | retry-after p50 / p99 ms |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     println!(
-        "| capacity (16 closed-loop sessions) | {rate:.0} | {n} | {n} | 0 | 0 | {cap_p50:.1} | {cap_p99:.1} | |",
-        n = at_capacity.len()
+        "| capacity (16 closed-loop sessions) | {rate:.0} | {} | {} | {refused_at_capacity} | 0 | {cap_p50:.1} | {cap_p99:.1} | |",
+        at_capacity.len() + refused_at_capacity,
+        at_capacity.len()
     );
     let adm_p50 = percentile(&mut admitted, 0.5);
     let adm_p99 = percentile(&mut admitted, 0.99);

@@ -1,7 +1,9 @@
 //! Admission by expected wait: a frame job is refused at once when the work
 //! ahead of it, at the model's measured cost per query row, would keep it
 //! waiting past its deadline or past `--max-queue-wait-ms`; the refusal's
-//! retry hint is the time that work takes to drain.
+//! retry hint is the time that work takes to drain. Time a step already
+//! spent behind its own session's earlier steps is charged against the
+//! queue-wait limit too.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -60,12 +62,27 @@ impl Admission {
         self.refusal(Duration::ZERO, budget).map_or(Ok(()), Err)
     }
 
-    /// Takes a job of `rows` query rows if it can finish by `deadline` and
-    /// within the queue-wait limit, counting its rows as queued; otherwise
-    /// the retry hint.
-    pub fn try_admit(&self, rows: usize, deadline: Instant, now: Instant) -> Result<(), Duration> {
+    /// The longest a step may wait for its session's earlier steps and the model together.
+    pub fn max_wait(&self) -> Duration {
+        self.max_wait
+    }
+
+    /// Takes a job of `rows` query rows, whose step already `waited` behind
+    /// its session's earlier steps, if it can finish by `deadline` and within
+    /// what is left of the queue-wait limit, counting its rows as queued;
+    /// otherwise the retry hint.
+    pub fn try_admit(
+        &self,
+        rows: usize,
+        deadline: Instant,
+        waited: Duration,
+        now: Instant,
+    ) -> Result<(), Duration> {
         let own = Duration::from_nanos(self.ns_per_row.load(Ordering::SeqCst) * rows as u64);
-        if let Some(retry) = self.refusal(own, deadline.saturating_duration_since(now)) {
+        let budget = deadline
+            .saturating_duration_since(now)
+            .min(self.max_wait.saturating_sub(waited));
+        if let Some(retry) = self.refusal(own, budget) {
             return Err(retry);
         }
         self.queued_rows.fetch_add(rows, Ordering::SeqCst);
@@ -113,12 +130,15 @@ mod tests {
         let a = Admission::new(ms(100));
         let now = Instant::now();
         assert!(
-            a.try_admit(2, now + ms(1), now).is_ok(),
+            a.try_admit(2, now + ms(1), ms(0), now).is_ok(),
             "nothing measured yet"
         );
         a.dequeued(2);
         a.record(2, ms(10));
-        assert!(a.try_admit(2, now + ms(1), now).is_ok(), "nothing ahead");
+        assert!(
+            a.try_admit(2, now + ms(1), ms(0), now).is_ok(),
+            "nothing ahead"
+        );
     }
 
     #[test]
@@ -128,14 +148,14 @@ mod tests {
         a.record(10, ms(50)); // 5 ms a row
         a.set_live(10); // 50 ms ahead
         assert!(
-            a.try_admit(2, now + ms(2000), now).is_ok(),
+            a.try_admit(2, now + ms(2000), ms(0), now).is_ok(),
             "60 ms fits 100 ms"
         );
         // 12 rows ahead now: 60 ms; a 2-row job needs 70 ms > 65 ms of deadline.
-        assert_eq!(a.try_admit(2, now + ms(65), now), Err(ms(60)));
+        assert_eq!(a.try_admit(2, now + ms(65), ms(0), now), Err(ms(60)));
         // More live rows: 100 + 10 ms > the 100 ms queue-wait limit.
         a.set_live(18);
-        assert_eq!(a.try_admit(2, now + ms(2000), now), Err(ms(100)));
+        assert_eq!(a.try_admit(2, now + ms(2000), ms(0), now), Err(ms(100)));
         assert!(
             a.check(ms(2000)).is_ok(),
             "100 ms ahead fits the 100 ms limit"
@@ -144,7 +164,22 @@ mod tests {
         // The queue drains: admitted again.
         a.dequeued(2);
         a.set_live(0);
-        assert!(a.try_admit(2, now + ms(2000), now).is_ok());
+        assert!(a.try_admit(2, now + ms(2000), ms(0), now).is_ok());
+    }
+
+    #[test]
+    fn time_waited_behind_the_session_counts_against_the_queue_wait_limit() {
+        let a = Admission::new(ms(100));
+        let now = Instant::now();
+        a.record(10, ms(50)); // 5 ms a row
+        a.set_live(6); // 30 ms ahead
+        assert!(a.try_admit(2, now + ms(2000), ms(0), now).is_ok());
+        a.dequeued(2);
+        // The same job after 80 ms behind its session's earlier steps: 40 ms > 20 ms left.
+        assert_eq!(a.try_admit(2, now + ms(2000), ms(80), now), Err(ms(30)));
+        // With nothing ahead the model is free, so a step that waited long still runs.
+        a.set_live(0);
+        assert!(a.try_admit(2, now + ms(2000), ms(500), now).is_ok());
     }
 
     #[test]

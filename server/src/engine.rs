@@ -83,6 +83,9 @@ pub struct FrameJob {
     pub follow_up: Option<FollowUp>,
     pub next_motion: Option<NextMotion>,
     pub deadline: Instant,
+    /// How long its step waited behind its session's earlier steps; it
+    /// counts against the queue-wait limit.
+    pub waited_in_order: Duration,
 }
 
 impl FrameJob {
@@ -99,6 +102,7 @@ impl FrameJob {
             follow_up: None,
             next_motion: None,
             deadline,
+            waited_in_order: Duration::ZERO,
         }
     }
 
@@ -234,7 +238,7 @@ impl Engine {
         let rows = job.rows();
         if let Job::Frame { job, .. } = &job {
             self.admission
-                .try_admit(rows, job.deadline, Instant::now())
+                .try_admit(rows, job.deadline, job.waited_in_order, Instant::now())
                 .map_err(overloaded)?;
         }
         self.arrivals.record(Instant::now());
@@ -262,6 +266,17 @@ impl Engine {
     /// costs a decode.
     pub fn check_room(&self, budget: Duration) -> Result<(), ServeError> {
         self.admission.check(budget).map_err(overloaded)
+    }
+
+    /// The latest a step that arrived at `arrived` may still be waiting
+    /// behind its own session's earlier steps.
+    pub fn wait_limit(&self, arrived: Instant) -> Instant {
+        arrived + self.admission.max_wait()
+    }
+
+    /// The refusal of a step that waited past [`Engine::wait_limit`].
+    pub fn waited_too_long(&self) -> ServeError {
+        overloaded(self.admission.drain_time())
     }
 
     /// Runs a frame's queries; fails fast with `Overloaded` when it would wait

@@ -84,6 +84,7 @@ struct Rounds<'a> {
     pixels: &'a Tensor,
     state: &'a [f32],
     deadline: Instant,
+    waited_in_order: Duration,
     timings: StepTimings,
 }
 
@@ -106,6 +107,7 @@ impl Rounds<'_> {
             queries,
             self.deadline,
         );
+        job.waited_in_order = self.waited_in_order;
         job.follow_up = follow_up;
         job.next_motion = next_motion;
         let result = self.app.engine.run(job).await?;
@@ -287,7 +289,20 @@ async fn step_in_session(
     deadline: Duration,
 ) -> Result<StepOutcome, ServeError> {
     let session = app.sessions.get_or_create(&step.session_id)?;
-    let _in_order = session.step_lock.lock().await;
+    // Steps of a session run in order; waiting behind earlier ones counts
+    // against the queue-wait limit like waiting for the model does.
+    let (queue_limit, step_deadline) = (app.engine.wait_limit(started), started + deadline);
+    let lock = session.step_lock.lock();
+    let _in_order = match tokio::time::timeout_at(queue_limit.min(step_deadline).into(), lock).await
+    {
+        Ok(guard) => guard,
+        Err(_) if step_deadline <= queue_limit => {
+            metrics::counter!(m::DROPPED_EXPIRED).increment(1);
+            return Err(ServeError::DeadlineExceeded);
+        }
+        Err(_) => return Err(app.engine.waited_too_long()),
+    };
+    let waited_in_order = started.elapsed();
     // Read the session; nothing is written back unless the step succeeds.
     let (step_index, previous, pending, last_predicted, correction) = {
         let mut state = session.state.lock().expect("not poisoned");
@@ -324,6 +339,7 @@ async fn step_in_session(
         pixels: &step.pixels,
         state: &step.state,
         deadline: started + deadline,
+        waited_in_order,
         timings: StepTimings::default(),
     };
     let task = step.task.as_str();

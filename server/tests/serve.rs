@@ -875,6 +875,54 @@ async fn a_failed_first_step_leaves_no_session_behind() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn waiting_behind_the_same_sessions_earlier_steps_counts_against_the_queue_wait_limit() {
+    let t = TestServer::start(|cfg| {
+        cfg.queue_capacity = 1024;
+        cfg.max_queue_wait_ms = 1;
+    })
+    .await;
+    let c = t.grpc().await;
+    // One session at a time never has model work ahead of it in the queue, so
+    // only the wait behind its own earlier steps can refuse these.
+    let mut tasks = vec![];
+    for _ in 0..16 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            c.step(step_req("one-robot", pb::QueryingMode::Flat)).await
+        }));
+    }
+    let (mut admitted, mut refused) = (0u64, 0);
+    for task in tasks {
+        match task.await.unwrap() {
+            Ok(_) => admitted += 1,
+            Err(status) => {
+                assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+                assert!(status.metadata().get("retry-after-ms").is_some());
+                refused += 1;
+            }
+        }
+    }
+    assert!(admitted >= 1, "the first step of the burst runs");
+    assert!(
+        refused >= 8,
+        "each of 16 steps waits behind the earlier ones, and a step is more than 1 ms of model work: {refused} refused"
+    );
+    let info = c
+        .clone()
+        .get_session(pb::GetSessionRequest {
+            session_id: "one-robot".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        info.step_index, admitted,
+        "refused steps leave the session as it was"
+    );
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn steps_that_would_wait_past_the_queue_wait_limit_are_refused_with_a_drain_hint() {
     // A roomy queue: only the expected wait can refuse here.
     let t = TestServer::start(|cfg| {
