@@ -75,7 +75,8 @@ fn mode_to_pb(name: &str) -> pb::QueryingMode {
     }
 }
 
-fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
+/// A step request off the wire, its mode and frame unpacked; nothing is checked yet.
+pub fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
     Ok(RawStep {
         mode: mode_of(req.mode, req.period)?,
         frame: frame_input(req.frame)?,

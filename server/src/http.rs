@@ -282,9 +282,10 @@ async fn session(
     Ok(Json(s.app.session(&id)?).into_response())
 }
 
+/// The JSON body of `POST /v1/sessions/{id}/step`.
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
-struct StepJson {
+pub struct StepJson {
     task: String,
     #[serde(default)]
     episode_id: String,
@@ -301,6 +302,22 @@ struct StepJson {
     state: Vec<f32>,
 }
 
+impl StepJson {
+    /// The step it asks for, its frame decoded from base64; nothing is checked yet.
+    pub fn into_raw(self, session_id: String) -> Result<RawStep, ServeError> {
+        Ok(RawStep {
+            session_id,
+            frame: json_frame(self.image_base64, self.raw)?,
+            mode: Mode::parse(&self.mode, self.period)?,
+            episode_id: self.episode_id,
+            task: self.task,
+            client_time_unix_us: self.client_time_unix_us,
+            resume: self.resume,
+            state: self.state,
+        })
+    }
+}
+
 /// A step body: JSON with a base64 frame, or a multipart form with an `image` file.
 async fn step_from_request(session_id: String, request: Request) -> Result<RawStep, ServeError> {
     let content_type = request
@@ -310,17 +327,8 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
         .unwrap_or("")
         .to_ascii_lowercase();
     if content_type.starts_with("application/json") {
-        let JsonBody(b) = JsonBody::<StepJson>::from_request(request, &()).await?;
-        return Ok(RawStep {
-            session_id,
-            frame: json_frame(b.image_base64, b.raw)?,
-            mode: Mode::parse(&b.mode, b.period)?,
-            episode_id: b.episode_id,
-            task: b.task,
-            client_time_unix_us: b.client_time_unix_us,
-            resume: b.resume,
-            state: b.state,
-        });
+        let JsonBody(body) = JsonBody::<StepJson>::from_request(request, &()).await?;
+        return body.into_raw(session_id);
     }
     if !content_type.starts_with("multipart/form-data") {
         return Err(ServeError::UnsupportedMediaType(format!(

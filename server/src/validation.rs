@@ -278,7 +278,8 @@ pub async fn frame_pixels(
     })
 }
 
-pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidStep, ServeError> {
+/// Checks every field of a step but the frame; returns the checked mode.
+pub fn check_fields(policy: &Policy, raw: &RawStep) -> Result<Mode, ServeError> {
     check_id("session_id", &raw.session_id, true)?;
     check_id("episode_id", &raw.episode_id, false)?;
     check_task(&raw.task)?;
@@ -294,6 +295,11 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
         }
     }
     check_state(policy, &raw.state)?;
+    Ok(mode)
+}
+
+pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidStep, ServeError> {
+    let mode = check_fields(policy, &raw)?;
     let frame = raw
         .frame
         .ok_or_else(|| ServeError::invalid("frame", "is missing"))?;
