@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rth_client.cli import friendly_errors, parser
+from rth_client.cli import add_server_args, connect, friendly_errors, parser
 from .robot import RobotConfig, run_robot
 
 STEP_FIELDS = ["t_s", "client_ms", "queue_wait_ms", "model_ms", "batch_size"]
@@ -204,11 +204,11 @@ def parse_robots(text: str) -> list[int]:
 
 @friendly_errors
 def main(argv=None) -> int:
-    from rth_client.client import MODES, RthClient
+    from rth_client.client import MODES
     from rth_client.sim import TASKS
 
     ap = parser(__doc__.split("\n\n")[0].replace("\n", " "))
-    ap.add_argument("--server", default="127.0.0.1:50051", help="gRPC address of a running server (loopback only)")
+    add_server_args(ap)  # --server (loopback only here), --token and the TLS files
     ap.add_argument("--robots", type=parse_robots, default=[1, 4, 16], help="robot counts to run, one after another")
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per robot count (1..600)")
     ap.add_argument("--episodes-per-robot", type=int, default=0, help="stop a robot after this many episodes (0 = run for --duration)")
@@ -229,7 +229,7 @@ def main(argv=None) -> int:
     if args.max_steps < 1 or args.episodes_per_robot < 0:
         ap.error("--max-steps must be >= 1 and --episodes-per-robot >= 0")
 
-    client = RthClient(args.server, timeout=args.step_timeout)
+    client = connect(args, timeout=args.step_timeout)
     info = client.model_info()
     client.close()
     trained = "trained" if info.trained else "UNTRAINED"
@@ -237,8 +237,11 @@ def main(argv=None) -> int:
         index=0, server=args.server, tasks=args.tasks or list(TASKS), duration_s=args.duration,
         max_episodes=args.episodes_per_robot, max_steps=args.max_steps, hz=args.hz, mode=args.mode,
         overlap=args.overlap, honor_terminate=args.honor_terminate, seed=args.seed, timeout_s=args.step_timeout,
+        token=args.token, tls=client.tls,
     )
-    config = {k: v for k, v in base.__dict__.items() if k != "index"}
+    # The report never holds the token; TLS shows as on or off.
+    config = {k: v for k, v in base.__dict__.items() if k not in ("index", "token", "tls")}
+    config["tls"] = client.tls is not None
     runs, summaries = [], []
     for k in args.robots:
         print(f"K={k}: {k} robot(s) for up to {args.duration:.0f} s ...", file=sys.stderr, flush=True)

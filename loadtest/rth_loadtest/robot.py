@@ -22,6 +22,8 @@ class RobotConfig:
     honor_terminate: bool
     seed: int
     timeout_s: float
+    token: str | None = None
+    tls: object = None  # rth_client.client.TlsFiles, for a server started with --tls-cert
 
 
 def run_robot(cfg: RobotConfig, ready, start, results) -> None:
@@ -30,7 +32,7 @@ def run_robot(cfg: RobotConfig, ready, start, results) -> None:
     from rth_client.run import run_episode
     from rth_client.sim import TabletopEnv
 
-    client = RthClient(cfg.server, timeout=cfg.timeout_s)
+    client = RthClient(cfg.server, timeout=cfg.timeout_s, token=cfg.token, tls=cfg.tls)
     env = None
     steps, episodes, errors = [], [], Counter()
     try:

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from rth_client.testing import free_port
+from rth_client.client import TlsFiles
+from rth_client.testing import free_port, running_server, tls_server_args, write_test_pki
 from rth_loadtest.main import RobotConfig, is_loopback, main, parse_robots, run_fleet, summarize, table, verdict
 
 
@@ -33,6 +34,28 @@ def test_an_unreachable_server_is_counted_as_errors_not_a_hang():
     summary = summarize(run_fleet(2, cfg))
     assert summary["steps"] == 0
     assert summary["errors"] == {"UNAVAILABLE": 2}
+
+
+def test_robots_reach_a_tls_server_with_a_token(tmp_path, capsys):
+    pki = write_test_pki(tmp_path)
+    tokens = tmp_path / "tokens"
+    tokens.write_text("fleet-secret\n")
+    args = (*tls_server_args(pki), "--auth-tokens-file", str(tokens))
+    with running_server(tmp_path, args, tls=TlsFiles(pki / "ca.pem"), token="fleet-secret") as server:
+        out = tmp_path / "report"
+        flags = ["--server", server.target, "--tls-ca", str(pki / "ca.pem"), "--token", "fleet-secret"]
+        code = main([*flags, "--robots", "2", "--duration", "2", "--max-steps", "3", "--hz", "20", "--out", str(out)])
+        assert code == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["results"][0]["steps"] > 0 and report["results"][0]["errors"] == {}
+        assert report["config"]["tls"] is True and "fleet-secret" not in (out / "report.json").read_text()
+
+    # Plaintext to the TLS port: grpc redials after the server's GOAWAY until the
+    # deadline; the run ends with one line that says so, it does not hang.
+    with running_server(tmp_path, tls_server_args(pki), tls=TlsFiles(pki / "ca.pem")) as server:
+        code = main(["--server", server.target, "--robots", "1", "--duration", "1", "--step-timeout", "2", "--out", str(tmp_path / "plain")])
+        err = capsys.readouterr().err
+        assert code == 2 and ("cannot reach the rth server" in err or "did not answer in time" in err), err
 
 
 def test_arguments_are_validated():

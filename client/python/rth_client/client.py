@@ -127,6 +127,7 @@ class RthClient:
 
     def __init__(self, target: str, token: str | None = None, timeout: float = 10.0, tls: "TlsFiles | None" = None):
         self.target = target
+        self.tls = tls
         self.channel = tls.channel(target) if tls else grpc.insecure_channel(target)
         self.stub = pb_grpc.PolicyStub(self.channel)
         self.metadata = [("authorization", f"Bearer {token}")] if token else []

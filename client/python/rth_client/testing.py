@@ -26,6 +26,29 @@ def server_binary() -> Path:
     return binary
 
 
+def write_test_pki(directory: Path) -> Path:
+    """A CA (ca.pem), a server certificate for 127.0.0.1 and localhost (server.pem,
+    server.key) and a client certificate (client.pem, client.key) from `trustme`, as
+    PEM files in `directory`, for TLS tests; returns `directory`."""
+    import trustme
+
+    d = Path(directory)
+    ca = trustme.CA()
+    server = ca.issue_cert("127.0.0.1", "localhost")
+    client = ca.issue_cert("robot-7")
+    ca.cert_pem.write_to_path(d / "ca.pem")
+    for name, cert in (("server", server), ("client", client)):
+        cert.private_key_pem.write_to_path(d / f"{name}.key")
+        (d / f"{name}.pem").write_bytes(b"".join(p.bytes() for p in cert.cert_chain_pems))
+    return d
+
+
+def tls_server_args(pki: Path, client_ca: bool = False) -> tuple[str, ...]:
+    """rth-server flags for TLS with the certificates of `write_test_pki`."""
+    args = ("--tls-cert", str(Path(pki) / "server.pem"), "--tls-key", str(Path(pki) / "server.key"))
+    return args + (("--tls-client-ca", str(Path(pki) / "ca.pem")) if client_ca else ())
+
+
 @contextmanager
 def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeout: float = 60.0, token: str | None = None, tls=None):
     """Yields an RthClient connected to a fresh server (with `token`, for a server

@@ -12,12 +12,11 @@ from pathlib import Path
 
 import grpc
 import pytest
-import trustme
 
 from rth_client.client import RthClient, TlsFiles
 from rth_client.run import main as rth_run
 from rth_client.sim import HOME_STATE, TabletopEnv
-from rth_client.testing import running_server
+from rth_client.testing import running_server, tls_server_args, write_test_pki
 
 FRAME_PNG = Path(__file__).resolve().parents[3] / "models" / "tests" / "fixtures" / "sim-pick-seed0.png"
 GRPCURL = shutil.which("grpcurl", path=str(Path(sys.executable).parent)) or shutil.which("grpcurl")
@@ -25,27 +24,12 @@ GRPCURL = shutil.which("grpcurl", path=str(Path(sys.executable).parent)) or shut
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
-    """A CA, a server certificate for 127.0.0.1, and a client certificate, as PEM files."""
-    d = tmp_path_factory.mktemp("pki")
-    ca = trustme.CA()
-    server = ca.issue_cert("127.0.0.1", "localhost")
-    client = ca.issue_cert("robot-7")
-    ca.cert_pem.write_to_path(d / "ca.pem")
-    server.private_key_pem.write_to_path(d / "server.key")
-    (d / "server.pem").write_bytes(b"".join(p.bytes() for p in server.cert_chain_pems))
-    client.private_key_pem.write_to_path(d / "client.key")
-    (d / "client.pem").write_bytes(b"".join(p.bytes() for p in client.cert_chain_pems))
-    return d
-
-
-def tls_args(pki: Path, client_ca: bool = False) -> tuple[str, ...]:
-    args = ("--tls-cert", str(pki / "server.pem"), "--tls-key", str(pki / "server.key"))
-    return args + (("--tls-client-ca", str(pki / "ca.pem")) if client_ca else ())
+    return write_test_pki(tmp_path_factory.mktemp("pki"))
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, pki):
-    with running_server(tmp_path_factory.mktemp("tls"), tls_args(pki), tls=TlsFiles(pki / "ca.pem")) as client:
+    with running_server(tmp_path_factory.mktemp("tls"), tls_server_args(pki), tls=TlsFiles(pki / "ca.pem")) as client:
         yield client
 
 
@@ -110,7 +94,7 @@ def test_a_plaintext_client_is_refused(server):
 
 def test_client_certificates_are_required_with_a_client_ca(tmp_path, pki):
     with_cert = TlsFiles(pki / "ca.pem", cert=pki / "client.pem", key=pki / "client.key")
-    with running_server(tmp_path, tls_args(pki, client_ca=True), tls=with_cert) as client:
+    with running_server(tmp_path, tls_server_args(pki, client_ca=True), tls=with_cert) as client:
         assert client.model_info().trained
         anonymous = RthClient(client.target, timeout=5, tls=TlsFiles(pki / "ca.pem"))
         with pytest.raises(grpc.RpcError) as err:
