@@ -2,8 +2,8 @@
 //! ahead of it, at the model's measured cost per query row, would keep it
 //! waiting past its deadline or past `--max-queue-wait-ms`; the refusal's
 //! retry hint is the time that work takes to drain. Time a step already
-//! spent behind its own session's earlier steps is charged against the
-//! queue-wait limit too.
+//! spent before its job (behind its own session's earlier steps, waiting for
+//! its previous step's motion) is charged against the queue-wait limit too.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -67,8 +67,8 @@ impl Admission {
         self.max_wait
     }
 
-    /// Takes a job of `rows` query rows, whose step already `waited` behind
-    /// its session's earlier steps, if it can finish by `deadline` and within
+    /// Takes a job of `rows` query rows, whose step already `waited` since it
+    /// arrived, if it can finish by `deadline` and within
     /// what is left of the queue-wait limit, counting its rows as queued;
     /// otherwise the retry hint.
     pub fn try_admit(

@@ -43,7 +43,8 @@ pub struct ServerConfig {
     /// ahead of it and the measured cost per query) is refused at once with
     /// RESOURCE_EXHAUSTED / 429 and the expected drain time as retry hint, in
     /// milliseconds; so is one that would miss its own deadline. Waiting
-    /// behind the same session's earlier steps uses it up too.
+    /// behind the same session's earlier steps, or for the previous step's
+    /// motion, uses it up too.
     #[arg(long, env = "RTH_MAX_QUEUE_WAIT_MS", default_value_t = 250, value_parser = clap::value_parser!(u64).range(1..))]
     pub max_queue_wait_ms: u64,
     /// Deadline of a request that sets none, in milliseconds.

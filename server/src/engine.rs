@@ -83,9 +83,10 @@ pub struct FrameJob {
     pub follow_up: Option<FollowUp>,
     pub next_motion: Option<NextMotion>,
     pub deadline: Instant,
-    /// How long its step waited behind its session's earlier steps; it
+    /// How long its step had already waited when the job was made (behind
+    /// its session's earlier steps, for its previous step's motion); it
     /// counts against the queue-wait limit.
-    pub waited_in_order: Duration,
+    pub waited: Duration,
 }
 
 impl FrameJob {
@@ -102,7 +103,7 @@ impl FrameJob {
             follow_up: None,
             next_motion: None,
             deadline,
-            waited_in_order: Duration::ZERO,
+            waited: Duration::ZERO,
         }
     }
 
@@ -238,7 +239,7 @@ impl Engine {
         let rows = job.rows();
         if let Job::Frame { job, .. } = &job {
             self.admission
-                .try_admit(rows, job.deadline, job.waited_in_order, Instant::now())
+                .try_admit(rows, job.deadline, job.waited, Instant::now())
                 .map_err(overloaded)?;
         }
         self.arrivals.record(Instant::now());
@@ -268,8 +269,8 @@ impl Engine {
         self.admission.check(budget).map_err(overloaded)
     }
 
-    /// The latest a step that arrived at `arrived` may still be waiting
-    /// behind its own session's earlier steps.
+    /// The latest a step that arrived at `arrived` may still be waiting,
+    /// behind its own session's earlier steps or for its previous motion.
     pub fn wait_limit(&self, arrived: Instant) -> Instant {
         arrived + self.admission.max_wait()
     }

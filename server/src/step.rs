@@ -84,7 +84,8 @@ struct Rounds<'a> {
     pixels: &'a Tensor,
     state: &'a [f32],
     deadline: Instant,
-    waited_in_order: Duration,
+    /// When the step arrived: the time since counts against the queue-wait limit.
+    arrived: Instant,
     timings: StepTimings,
 }
 
@@ -107,7 +108,7 @@ impl Rounds<'_> {
             queries,
             self.deadline,
         );
-        job.waited_in_order = self.waited_in_order;
+        job.waited = self.arrived.elapsed();
         job.follow_up = follow_up;
         job.next_motion = next_motion;
         let result = self.app.engine.run(job).await?;
@@ -241,12 +242,12 @@ impl DeferredMotion {
     }
 }
 
-/// The previous step's motion, waiting (within the deadline) for it if it is
-/// still being decoded; `None` if that failed.
+/// The previous step's motion, waiting for it if it is still being decoded;
+/// `None` if that failed.
 async fn previous_motion(
     pending: Option<PendingMotion>,
     ready: Option<String>,
-    deadline: Instant,
+    wait: &WaitLimits<'_>,
 ) -> Result<Option<String>, ServeError> {
     let Some(pending) = pending else {
         if ready.is_some() {
@@ -256,13 +257,34 @@ async fn previous_motion(
         return Ok(ready);
     };
     let started = Instant::now();
-    let motion = tokio::time::timeout_at(deadline.into(), pending.wait())
-        .await
-        .map_err(|_| ServeError::DeadlineExceeded)?;
+    let motion = wait.bound(pending.wait()).await?;
     metrics::histogram!(m::MOTION_WAIT).record(started.elapsed().as_secs_f64());
     let outcome = if motion.is_some() { "waited" } else { "failed" };
     metrics::counter!(m::MOTION_WAITS, "outcome" => outcome).increment(1);
     Ok(motion)
+}
+
+/// How long a step may wait before its model work: until the queue-wait
+/// limit (then it is refused as overloaded, with the engine's drain time as
+/// the retry hint) or its deadline, whichever comes first.
+struct WaitLimits<'a> {
+    queue_limit: Instant,
+    deadline: Instant,
+    overloaded: &'a (dyn Fn() -> ServeError + Sync),
+}
+
+impl WaitLimits<'_> {
+    async fn bound<T>(&self, wait: impl std::future::Future<Output = T>) -> Result<T, ServeError> {
+        let until = self.queue_limit.min(self.deadline);
+        match tokio::time::timeout_at(until.into(), wait).await {
+            Ok(out) => Ok(out),
+            Err(_) if self.deadline <= self.queue_limit => {
+                metrics::counter!(m::DROPPED_EXPIRED).increment(1);
+                Err(ServeError::DeadlineExceeded)
+            }
+            Err(_) => Err((self.overloaded)()),
+        }
+    }
 }
 
 /// Runs one step whose request arrived at `received` (its deadline and its
@@ -289,20 +311,16 @@ async fn step_in_session(
     deadline: Duration,
 ) -> Result<StepOutcome, ServeError> {
     let session = app.sessions.get_or_create(&step.session_id)?;
-    // Steps of a session run in order; waiting behind earlier ones counts
-    // against the queue-wait limit like waiting for the model does.
-    let (queue_limit, step_deadline) = (app.engine.wait_limit(started), started + deadline);
-    let lock = session.step_lock.lock();
-    let _in_order = match tokio::time::timeout_at(queue_limit.min(step_deadline).into(), lock).await
-    {
-        Ok(guard) => guard,
-        Err(_) if step_deadline <= queue_limit => {
-            metrics::counter!(m::DROPPED_EXPIRED).increment(1);
-            return Err(ServeError::DeadlineExceeded);
-        }
-        Err(_) => return Err(app.engine.waited_too_long()),
+    // Steps of a session run in order; waiting behind earlier ones, and for
+    // the previous step's motion, counts against the queue-wait limit like
+    // waiting for the model does.
+    let overloaded = || app.engine.waited_too_long();
+    let wait = WaitLimits {
+        queue_limit: app.engine.wait_limit(started),
+        deadline: started + deadline,
+        overloaded: &overloaded,
     };
-    let waited_in_order = started.elapsed();
+    let _in_order = wait.bound(session.step_lock.lock()).await?;
     // Read the session; nothing is written back unless the step succeeds.
     let (step_index, previous, pending, last_predicted, correction) = {
         let mut state = session.state.lock().expect("not poisoned");
@@ -339,7 +357,7 @@ async fn step_in_session(
         pixels: &step.pixels,
         state: &step.state,
         deadline: started + deadline,
-        waited_in_order,
+        arrived: started,
         timings: StepTimings::default(),
     };
     let task = step.task.as_str();
@@ -361,7 +379,7 @@ async fn step_in_session(
                 let predicted = rounds.text(&out[1])?;
                 (out.swap_remove(0), used.clone(), predicted)
             }
-            None => match previous_motion(pending, previous, rounds.deadline).await? {
+            None => match previous_motion(pending, previous, &wait).await? {
                 Some(used) => {
                     let (action, motion) = rounds.action_first(task, &used).await?;
                     deferred = Some(motion);
@@ -523,4 +541,58 @@ async fn record_correction(
         })?;
     metrics::counter!(m::CORRECTIONS).increment(1);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits(
+        queue_ms: u64,
+        deadline_ms: u64,
+        overloaded: &(dyn Fn() -> ServeError + Sync),
+    ) -> WaitLimits<'_> {
+        let now = Instant::now();
+        WaitLimits {
+            queue_limit: now + Duration::from_millis(queue_ms),
+            deadline: now + Duration::from_millis(deadline_ms),
+            overloaded,
+        }
+    }
+
+    fn refused() -> ServeError {
+        ServeError::Overloaded { retry_after_ms: 7 }
+    }
+
+    #[tokio::test]
+    async fn a_previous_motion_still_decoding_past_the_queue_wait_limit_is_refused_as_overloaded() {
+        let (pending, _still_decoding) = PendingMotion::new();
+        let wait = limits(20, 10_000, &refused);
+        let started = Instant::now();
+        let out = previous_motion(Some(pending.clone()), None, &wait).await;
+        assert!(
+            matches!(out, Err(ServeError::Overloaded { retry_after_ms: 7 })),
+            "{out:?}"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(5),
+            "refused at the limit, not the deadline"
+        );
+        assert!(
+            pending.wanted.load(std::sync::atomic::Ordering::SeqCst),
+            "the model thread was asked for it"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_finished_motion_is_used_and_a_deadline_before_the_limit_expires_the_step() {
+        let (pending, done) = PendingMotion::new();
+        done.send(Some(Some("move arm up".into()))).unwrap();
+        let wait = limits(10_000, 10_000, &refused);
+        let out = previous_motion(Some(pending), None, &wait).await.unwrap();
+        assert_eq!(out.as_deref(), Some("move arm up"));
+        let wait = limits(10_000, 20, &refused);
+        let out = wait.bound(std::future::pending::<()>()).await;
+        assert!(matches!(out, Err(ServeError::DeadlineExceeded)), "{out:?}");
+    }
 }
