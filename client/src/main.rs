@@ -178,6 +178,12 @@ fn read_states(path: &PathBuf, frames: usize) -> Result<Vec<Vec<f32>>> {
 
 #[tokio::main]
 async fn main() -> Result<()> {
+    // SAFETY: restores SIGPIPE's default (Rust starts with it ignored), so `rth-client … | head`
+    // ends quietly as other Unix tools do instead of panicking in println!.
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let tls = match (&cli.tls_ca, &cli.tls_cert, &cli.tls_key) {
         (Some(ca), cert, key) => Some(TlsOptions {

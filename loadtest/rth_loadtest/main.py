@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     ap.add_argument("--hz", type=float, default=10.0, help="control rate; each action takes 1/hz s (0 = as fast as possible)")
     ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
     ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
-    ap.add_argument("--honor-terminate", action="store_true", help="end episodes when the policy says terminate (off: the untrained checkpoint says it at once)")
+    ap.add_argument("--honor-terminate", action="store_true", help="end episodes when the policy says terminate (off: a load test measures serving, and an untrained checkpoint says it at once)")
     ap.add_argument("--task", action="append", dest="tasks", choices=sorted(TASKS), help="tasks to cycle through (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="episode seeds start here")
     ap.add_argument("--step-timeout", type=float, default=10.0, help="seconds before a step counts as DEADLINE_EXCEEDED")

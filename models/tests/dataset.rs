@@ -186,3 +186,25 @@ fn the_cli_prints_a_verdict_and_names_new_checkpoints_after_preset_and_seed() {
         );
     }
 }
+
+/// `rth-models … | head`: a reader that goes away ends the CLI quietly.
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_cli_quietly_not_with_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rth-models"))
+        .args(["parse", "move arm up"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // gone before the CLI has started, let alone printed
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        out.status.success() || out.status.signal() == Some(libc::SIGPIPE),
+        "{:?}",
+        out.status
+    );
+}

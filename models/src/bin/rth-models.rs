@@ -213,6 +213,12 @@ struct TrainArgs {
 }
 
 fn main() -> Result<()> {
+    // SAFETY: restores SIGPIPE's default (Rust starts with it ignored), so `rth-models … | head`
+    // ends quietly as other Unix tools do instead of panicking in println!.
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match cli.command {
         Command::Train(args) => commands::train(args)?,
