@@ -97,8 +97,8 @@ fn retry_hint(status: &tonic::Status) -> Option<u64> {
 }
 
 enum Outcome {
-    /// Client latency, and the server's total and queue-wait time, in ms.
-    Admitted(f64, f64, f64),
+    /// Client latency, and the server's total, queue-wait and model time, in ms.
+    Admitted(f64, f64, f64, f64),
     Refused(Option<u64>),
     Failed(tonic::Code),
 }
@@ -157,6 +157,7 @@ async fn main() {
                         t.elapsed().as_secs_f64() * 1e3,
                         timings.total_ms,
                         timings.queue_wait_ms,
+                        timings.model_ms,
                     )
                 }
                 Err(s) if s.code() == tonic::Code::ResourceExhausted => {
@@ -184,14 +185,15 @@ async fn main() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let (mut admitted, mut retry_hints, mut refused, mut failed) = (Vec::new(), Vec::new(), 0, 0);
-    let (mut server_total, mut queue_wait) = (Vec::new(), Vec::new());
+    let (mut server_total, mut queue_wait, mut model) = (Vec::new(), Vec::new(), Vec::new());
     let sent = tasks.len();
     for t in tasks {
         match t.await.unwrap() {
-            Outcome::Admitted(ms, total, wait) => {
+            Outcome::Admitted(ms, total, wait, model_ms) => {
                 admitted.push(ms);
                 server_total.push(total);
                 queue_wait.push(wait);
+                model.push(model_ms);
             }
             Outcome::Refused(hint) => {
                 refused += 1;
@@ -230,11 +232,13 @@ async fn main() {
         percentile(&mut retry_hints, 0.99),
     );
     println!(
-        "admitted steps under overload, server side: total p50 {:.1} / p99 {:.1} ms, of which waiting for the model p50 {:.1} / p99 {:.1} ms",
+        "admitted steps under overload, server side: total p50 {:.1} / p99 {:.1} ms, of which waiting for the model p50 {:.1} / p99 {:.1} ms and model time p50 {:.1} / p99 {:.1} ms",
         percentile(&mut server_total.clone(), 0.5),
         percentile(&mut server_total, 0.99),
         percentile(&mut queue_wait.clone(), 0.5),
         percentile(&mut queue_wait, 0.99),
+        percentile(&mut model.clone(), 0.5),
+        percentile(&mut model, 0.99),
     );
     println!(
         "admitted p99 under overload: {:.1}× the p99 at capacity (target ≤ 3×); recovery: {} after the load stopped (target ≤ 200 ms; {probes} probe steps)",
