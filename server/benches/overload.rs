@@ -185,7 +185,7 @@ async fn main() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let (mut admitted, mut retry_hints, mut refused, mut failed) = (Vec::new(), Vec::new(), 0, 0);
-    let (mut server_total, mut queue_wait, mut model) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut server_total, mut queue_wait, mut model_time) = (Vec::new(), Vec::new(), Vec::new());
     let sent = tasks.len();
     for t in tasks {
         match t.await.unwrap() {
@@ -193,7 +193,7 @@ async fn main() {
                 admitted.push(ms);
                 server_total.push(total);
                 queue_wait.push(wait);
-                model.push(model_ms);
+                model_time.push(model_ms);
             }
             Outcome::Refused(hint) => {
                 refused += 1;
@@ -237,8 +237,8 @@ async fn main() {
         percentile(&mut server_total, 0.99),
         percentile(&mut queue_wait.clone(), 0.5),
         percentile(&mut queue_wait, 0.99),
-        percentile(&mut model.clone(), 0.5),
-        percentile(&mut model, 0.99),
+        percentile(&mut model_time.clone(), 0.5),
+        percentile(&mut model_time, 0.99),
     );
     println!(
         "admitted p99 under overload: {:.1}× the p99 at capacity (target ≤ 3×); recovery: {} after the load stopped (target ≤ 200 ms; {probes} probe steps)",
