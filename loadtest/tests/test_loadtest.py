@@ -40,7 +40,8 @@ def test_robots_reach_a_tls_server_with_a_token(tmp_path, capsys):
     pki = write_test_pki(tmp_path)
     tokens = tmp_path / "tokens"
     tokens.write_text("fleet-secret\n")
-    args = (*tls_server_args(pki), "--auth-tokens-file", str(tokens))
+    # As in conftest: a slow machine must not turn this into an admission test.
+    args = (*tls_server_args(pki), "--auth-tokens-file", str(tokens), "--max-queue-wait-ms", "30000")
     with running_server(tmp_path, args, tls=TlsFiles(pki / "ca.pem"), token="fleet-secret") as server:
         out = tmp_path / "report"
         flags = ["--server", server.target, "--tls-ca", str(pki / "ca.pem"), "--token", "fleet-secret"]

@@ -198,7 +198,8 @@ fn a_closed_stdout_ends_the_cli_quietly_not_with_a_panic() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    drop(child.stdout.take()); // gone before the CLI has started, let alone printed
+    // Almost always gone before the CLI prints; if it printed first, it exited 0.
+    drop(child.stdout.take());
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
