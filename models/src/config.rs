@@ -228,6 +228,33 @@ pub struct TrainingRun {
     /// The trained checkpoint this run started from (`rth-models train --init`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initialized_from: Option<Box<ParentCheckpoint>>,
+    /// The correction recordings it also learned from (`--corrections`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corrections: Option<CorrectionsUsed>,
+}
+
+/// How a run learned from correction recordings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CorrectionsUsed {
+    /// `motion` (RT-H-Intervene), `motion_and_action` (RT-H-InterveneAction)
+    /// or `action` (flat-IWR).
+    pub queries: String,
+    /// Share of each batch's training queries drawn from the corrections.
+    pub share: f64,
+    pub recordings: Vec<CorrectionData>,
+}
+
+/// What a run took from one correction recording.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CorrectionData {
+    pub path: String,
+    /// Steered steps of the kind the run learns from, in episodes reported successful.
+    pub steps: usize,
+    pub episodes: usize,
+    /// Steps left out: their episode failed or never reported an outcome.
+    pub unsuccessful_steps: usize,
+    /// Steps of the other kind (teleoperated for RT-H, language for flat).
+    pub other_kind_steps: usize,
 }
 
 /// A checkpoint a training run started from, with the record of how it was trained.

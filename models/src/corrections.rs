@@ -9,7 +9,13 @@
 //! the frame bytes as the client sent them (JPEG, PNG, or raw RGB8). A crash
 //! can leave the last record incomplete; readers skip such a torn tail and
 //! writers cut it off before appending.
+//!
+//! Two kinds of record share the file: a corrected step ([`CorrectionMeta`]
+//! and its frame), and an episode's outcome ([`EpisodeOutcome`], no frame),
+//! which the robot reports when an episode ends. Training keeps only the steps
+//! of episodes reported successful ([`CorrectionLog::successful_steps`]).
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -19,6 +25,19 @@ use crate::error::{ModelError, Result};
 pub const MAGIC: &[u8; 8] = b"RTHCOR01";
 /// Records larger than this are treated as corruption, not allocated.
 pub const MAX_RECORD_BYTES: usize = 64 << 20;
+
+/// How the operator steered a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CorrectionKind {
+    /// A language-motion correction: the action query ran on the operator's
+    /// motion (RT-H), and `action` is what it produced.
+    #[default]
+    Language,
+    /// Teleoperation: the operator's own `action` drove the robot (what IWR
+    /// learns from); `correction` is that action's labeled motion.
+    Teleop,
+}
 
 /// What is known about a corrected step besides its frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,6 +59,18 @@ pub struct CorrectionMeta {
     /// The robot state the step sent (empty if it sent none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub state: Vec<f32>,
+    #[serde(default)]
+    pub kind: CorrectionKind,
+    /// The action the robot executed at this step (empty in recordings made
+    /// before it was kept).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action: Vec<f32>,
+    /// The checkpoint that served the step, and its action dimensions, so
+    /// training can refuse a recording made with another policy.
+    #[serde(default)]
+    pub checkpoint: String,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_names: Vec<String>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -48,13 +79,60 @@ pub struct CorrectionRecord {
     pub frame: Vec<u8>,
 }
 
+/// How an episode ended, as its robot reported it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeOutcome {
+    pub session_id: String,
+    pub episode_id: String,
+    pub success: bool,
+    /// Steps the session had taken in the episode when it was reported.
+    pub steps: u64,
+    pub timestamp_unix_us: u64,
+    pub checkpoint: String,
+}
+
+/// One entry of a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Record {
+    Step(CorrectionRecord),
+    Outcome(EpisodeOutcome),
+}
+
+/// How a record's metadata is told apart: an outcome has exactly its own
+/// fields, a step has fields an outcome lacks.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum AnyMeta {
+    Outcome(EpisodeOutcome),
+    Step(Box<CorrectionMeta>),
+}
+
+impl From<CorrectionRecord> for Record {
+    fn from(r: CorrectionRecord) -> Self {
+        Record::Step(r)
+    }
+}
+
+impl From<EpisodeOutcome> for Record {
+    fn from(o: EpisodeOutcome) -> Self {
+        Record::Outcome(o)
+    }
+}
+
 /// Encodes one record (length, checksum, payload) for appending.
-pub fn encode_record(record: &CorrectionRecord) -> Vec<u8> {
-    let meta = serde_json::to_vec(&record.meta).expect("metadata serializes");
-    let mut payload = Vec::with_capacity(4 + meta.len() + record.frame.len());
+pub fn encode_record(record: &Record) -> Vec<u8> {
+    let (meta, frame): (Vec<u8>, &[u8]) = match record {
+        Record::Step(r) => (
+            serde_json::to_vec(&r.meta).expect("metadata serializes"),
+            &r.frame,
+        ),
+        Record::Outcome(o) => (serde_json::to_vec(o).expect("outcome serializes"), &[]),
+    };
+    let mut payload = Vec::with_capacity(4 + meta.len() + frame.len());
     payload.extend_from_slice(&(meta.len() as u32).to_le_bytes());
     payload.extend_from_slice(&meta);
-    payload.extend_from_slice(&record.frame);
+    payload.extend_from_slice(frame);
     let mut out = Vec::with_capacity(8 + payload.len());
     out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
     out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
@@ -65,7 +143,7 @@ pub fn encode_record(record: &CorrectionRecord) -> Vec<u8> {
 /// The records of a recording, with what could not be read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectionLog {
-    pub records: Vec<CorrectionRecord>,
+    pub records: Vec<Record>,
     /// Byte length of the prefix up to the end of the last whole record.
     pub valid_len: u64,
     pub torn_tail_bytes: u64,
@@ -76,7 +154,7 @@ pub struct CorrectionLog {
 }
 
 /// The record starting at `bytes[0]` and its encoded length, if one does.
-fn record_at(bytes: &[u8]) -> Option<(CorrectionRecord, usize)> {
+fn record_at(bytes: &[u8]) -> Option<(Record, usize)> {
     let header = bytes.get(..8)?;
     let len = u32::from_le_bytes(header[..4].try_into().expect("4 bytes")) as usize;
     let crc = u32::from_le_bytes(header[4..8].try_into().expect("4 bytes"));
@@ -137,7 +215,7 @@ pub fn parse_corrections(bytes: &[u8]) -> Result<CorrectionLog> {
 }
 
 /// A recording of exactly these records, as [`parse_corrections`] reads it.
-pub fn encode_recording(records: &[CorrectionRecord]) -> Vec<u8> {
+pub fn encode_recording(records: &[Record]) -> Vec<u8> {
     let mut out = MAGIC.to_vec();
     for r in records {
         out.extend(encode_record(r));
@@ -145,7 +223,7 @@ pub fn encode_recording(records: &[CorrectionRecord]) -> Vec<u8> {
     out
 }
 
-fn decode_payload(payload: &[u8]) -> std::result::Result<CorrectionRecord, String> {
+fn decode_payload(payload: &[u8]) -> std::result::Result<Record, String> {
     if payload.len() < 4 {
         return Err("payload shorter than its header".into());
     }
@@ -153,12 +231,50 @@ fn decode_payload(payload: &[u8]) -> std::result::Result<CorrectionRecord, Strin
     if payload.len() < 4 + meta_len {
         return Err("metadata runs past the record".into());
     }
-    let meta: CorrectionMeta = serde_json::from_slice(&payload[4..4 + meta_len])
+    let meta: AnyMeta = serde_json::from_slice(&payload[4..4 + meta_len])
         .map_err(|e| format!("metadata is not valid JSON: {e}"))?;
-    Ok(CorrectionRecord {
-        meta,
-        frame: payload[4 + meta_len..].to_vec(),
+    let frame = &payload[4 + meta_len..];
+    Ok(match meta {
+        AnyMeta::Step(meta) => Record::Step(CorrectionRecord {
+            meta: *meta,
+            frame: frame.to_vec(),
+        }),
+        AnyMeta::Outcome(o) if frame.is_empty() => Record::Outcome(o),
+        AnyMeta::Outcome(_) => return Err("an episode outcome carries no frame".into()),
     })
+}
+
+impl CorrectionLog {
+    /// The corrected steps, in recording order.
+    pub fn steps(&self) -> impl Iterator<Item = &CorrectionRecord> {
+        self.records.iter().filter_map(|r| match r {
+            Record::Step(s) => Some(s),
+            Record::Outcome(_) => None,
+        })
+    }
+
+    /// The last outcome reported for each `(session_id, episode_id)`.
+    pub fn outcomes(&self) -> HashMap<(&str, &str), &EpisodeOutcome> {
+        let mut out = HashMap::new();
+        for r in &self.records {
+            if let Record::Outcome(o) = r {
+                out.insert((o.session_id.as_str(), o.episode_id.as_str()), o);
+            }
+        }
+        out
+    }
+
+    /// The corrected steps of episodes reported successful (the paper trains
+    /// only on those), and how many steps were left out for lacking one.
+    pub fn successful_steps(&self) -> (Vec<&CorrectionRecord>, usize) {
+        let outcomes = self.outcomes();
+        let (kept, dropped): (Vec<_>, Vec<_>) = self.steps().partition(|s| {
+            outcomes
+                .get(&(s.meta.session_id.as_str(), s.meta.episode_id.as_str()))
+                .is_some_and(|o| o.success)
+        });
+        (kept, dropped.len())
+    }
 }
 
 /// Reads a recording from disk; a missing file is an empty recording.
@@ -177,11 +293,15 @@ pub fn read_corrections(path: &Path) -> Result<CorrectionLog> {
 mod tests {
     use super::*;
 
-    fn record(i: u64) -> CorrectionRecord {
+    fn record(i: u64) -> Record {
+        Record::Step(step(i, "e"))
+    }
+
+    fn step(i: u64, episode: &str) -> CorrectionRecord {
         CorrectionRecord {
             meta: CorrectionMeta {
                 session_id: "s".into(),
-                episode_id: "e".into(),
+                episode_id: episode.into(),
                 step_index: i,
                 task: "pick the red cube".into(),
                 correction: "move arm left".into(),
@@ -191,9 +311,28 @@ mod tests {
                 frame_width: 0,
                 frame_height: 0,
                 state: vec![],
+                kind: CorrectionKind::Language,
+                action: vec![0.1; 8],
+                checkpoint: "rth-test".into(),
+                action_names: vec!["x".into()],
             },
             frame: vec![i as u8; 100],
         }
+    }
+
+    fn outcome(episode: &str, success: bool) -> Record {
+        Record::Outcome(EpisodeOutcome {
+            session_id: "s".into(),
+            episode_id: episode.into(),
+            success,
+            steps: 9,
+            timestamp_unix_us: 2,
+            checkpoint: "rth-test".into(),
+        })
+    }
+
+    fn step_indices(log: &CorrectionLog) -> Vec<u64> {
+        log.steps().map(|r| r.meta.step_index).collect()
     }
 
     fn file(n: u64) -> Vec<u8> {
@@ -234,8 +373,7 @@ mod tests {
         let one = file(1).len();
         bytes[one + 20] ^= 0xff;
         let log = parse_corrections(&bytes).unwrap();
-        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
-        assert_eq!(steps, vec![0, 2, 3]);
+        assert_eq!(step_indices(&log), vec![0, 2, 3]);
         assert_eq!(
             log.damaged,
             vec![(one as u64, (file(2).len() - one) as u64)]
@@ -249,8 +387,7 @@ mod tests {
         bytes.extend_from_slice(&encode_record(&record(7))[..50]);
         bytes.extend(encode_record(&record(8)));
         let log = parse_corrections(&bytes).unwrap();
-        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
-        assert_eq!(steps, vec![0, 1, 8]);
+        assert_eq!(step_indices(&log), vec![0, 1, 8]);
         assert_eq!(log.damaged, vec![(file(2).len() as u64, 50)]);
         assert_eq!(encode_recording(&log.records), {
             let mut clean = file(2);
@@ -258,5 +395,39 @@ mod tests {
             clean
         });
         assert!(parse_corrections(b"NOTMAGIC....").is_err());
+    }
+
+    #[test]
+    fn only_steps_of_episodes_reported_successful_are_kept() {
+        let records = vec![
+            Record::Step(step(0, "won")),
+            Record::Step(step(1, "lost")),
+            outcome("lost", false),
+            Record::Step(step(2, "unreported")),
+            Record::Step(step(3, "won")),
+            outcome("won", true),
+        ];
+        let log = parse_corrections(&encode_recording(&records)).unwrap();
+        assert_eq!(log.records, records);
+        let (kept, dropped) = log.successful_steps();
+        let kept: Vec<u64> = kept.iter().map(|r| r.meta.step_index).collect();
+        assert_eq!((kept, dropped), (vec![0, 3], 2));
+    }
+
+    #[test]
+    fn a_step_written_before_kinds_and_actions_were_recorded_still_reads() {
+        let meta = br#"{"session_id":"s","episode_id":"e","step_index":4,"task":"t","correction":"stop","predicted_motion":"stop","timestamp_unix_us":1,"frame_format":"png","frame_width":0,"frame_height":0}"#;
+        let mut payload = (meta.len() as u32).to_le_bytes().to_vec();
+        payload.extend_from_slice(meta);
+        payload.extend_from_slice(b"frame");
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        bytes.extend_from_slice(&payload);
+        let log = parse_corrections(&bytes).unwrap();
+        let step = log.steps().next().unwrap();
+        assert_eq!(step.meta.kind, CorrectionKind::Language);
+        assert!(step.meta.action.is_empty() && step.meta.checkpoint.is_empty());
+        assert_eq!(step.frame, b"frame");
     }
 }

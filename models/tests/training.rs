@@ -163,6 +163,9 @@ mod runs {
             keypoints: 0,
             resume: false,
             init: None,
+            corrections: vec![],
+            correction_queries: None,
+            correction_share: rth_models::training::DEFAULT_CORRECTION_SHARE,
             command: "test".into(),
         }
     }
@@ -511,6 +514,196 @@ mod runs {
             "| close gripper |",
         ] {
             assert!(stdout.contains(row), "{row:?} missing from\n{stdout}");
+        }
+    }
+
+    mod corrections {
+        //! `--corrections`: learning from the server's correction recording.
+
+        use super::*;
+        use rth_models::corrections::{
+            encode_recording, CorrectionKind, CorrectionMeta, CorrectionRecord, EpisodeOutcome,
+            Record,
+        };
+        use rth_models::training::corrections::CorrectionQueries;
+        use rth_models::ActionSpace;
+
+        const CORRECTION: &str = "move arm left";
+
+        fn frame() -> Vec<u8> {
+            std::fs::read(
+                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tabletop.png"),
+            )
+            .unwrap()
+        }
+
+        fn step(episode: &str, index: u64, correction: &str, names: &[&str]) -> Record {
+            Record::Step(CorrectionRecord {
+                meta: CorrectionMeta {
+                    session_id: "robot".into(),
+                    episode_id: episode.into(),
+                    step_index: index,
+                    task: "pick the red cube".into(),
+                    correction: correction.into(),
+                    predicted_motion: "move arm forward".into(),
+                    timestamp_unix_us: 1,
+                    frame_format: "png".into(),
+                    frame_width: 0,
+                    frame_height: 0,
+                    state: vec![],
+                    kind: CorrectionKind::Language,
+                    action: vec![0.0; names.len()],
+                    checkpoint: "test-run".into(),
+                    action_names: names.iter().map(|n| n.to_string()).collect(),
+                },
+                frame: frame(),
+            })
+        }
+
+        fn outcome(episode: &str, success: bool) -> Record {
+            Record::Outcome(EpisodeOutcome {
+                session_id: "robot".into(),
+                episode_id: episode.into(),
+                success,
+                steps: 3,
+                timestamp_unix_us: 2,
+                checkpoint: "test-run".into(),
+            })
+        }
+
+        /// The motion `policy` predicts for the fixture frame.
+        fn predicted_motion(dir: &Path) -> String {
+            let policy = load_policy_dir(dir, &Device::Cpu).unwrap();
+            let png = frame();
+            let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
+            let out = policy
+                .step(
+                    &[StepInput {
+                        image: &images[0],
+                        task: "pick the red cube",
+                        previous_motion: None,
+                    }],
+                    StepMode::Sync,
+                )
+                .unwrap();
+            out[0].predicted_motion.clone().unwrap()
+        }
+
+        fn parent() -> (tempfile::TempDir, PathBuf) {
+            let dir = tempfile::tempdir().unwrap();
+            train(
+                options(dir.path(), 4, false),
+                &AtomicBool::new(false),
+                |_| {},
+            )
+            .unwrap();
+            let best = dir.path().join(BEST_DIR);
+            (dir, best)
+        }
+
+        #[test]
+        fn the_motion_query_learns_the_corrections_of_successful_episodes() {
+            let (_keep, parent) = parent();
+            assert_ne!(predicted_motion(&parent), CORRECTION);
+            let names = ActionSpace::tabletop().names();
+            let dir = tempfile::tempdir().unwrap();
+            let recording = dir.path().join("corrections.rthc");
+            let mut records: Vec<Record> =
+                (0..3).map(|i| step("won", i, CORRECTION, &names)).collect();
+            records.push(outcome("won", true));
+            // A failed episode's corrections teach failure: they are left out.
+            records.extend((0..3).map(|i| step("lost", i, "close gripper", &names)));
+            records.push(outcome("lost", false));
+            std::fs::write(&recording, encode_recording(&records)).unwrap();
+
+            let fine_tune = |out: &Path, corrections: Vec<PathBuf>| TrainOptions {
+                init: Some(parent.clone()),
+                corrections,
+                correction_share: 0.5,
+                eval_every: 30,
+                ..options(out, 30, false)
+            };
+            // The same steps on the demonstrations alone do not teach it.
+            let control = tempfile::tempdir().unwrap();
+            train(
+                fine_tune(control.path(), vec![]),
+                &AtomicBool::new(false),
+                |_| {},
+            )
+            .unwrap();
+            assert_ne!(predicted_motion(&control.path().join(BEST_DIR)), CORRECTION);
+
+            let out = tempfile::tempdir().unwrap();
+            let mut seen = None;
+            train(
+                fine_tune(out.path(), vec![recording.clone()]),
+                &AtomicBool::new(false),
+                |p| {
+                    if let Progress::Corrections { steps, episodes } = p {
+                        seen = Some((steps, episodes));
+                    }
+                },
+            )
+            .unwrap();
+            assert_eq!(seen, Some((3, 1)), "only the successful episode's steps");
+            let best = out.path().join(BEST_DIR);
+            assert_eq!(predicted_motion(&best), CORRECTION);
+            let policy = load_policy_dir(&best, &Device::Cpu).unwrap();
+            let used = policy.config.training_run.unwrap().corrections.unwrap();
+            assert_eq!((used.queries.as_str(), used.share), ("motion", 0.5));
+            assert_eq!(
+                (
+                    used.recordings[0].steps,
+                    used.recordings[0].unsuccessful_steps
+                ),
+                (3, 3)
+            );
+        }
+
+        #[test]
+        fn a_recording_of_another_action_space_or_checkpoint_is_refused() {
+            let (_keep, parent) = parent();
+            let dir = tempfile::tempdir().unwrap();
+            let refused = |records: Vec<Record>, queries| {
+                let recording = dir.path().join("c.rthc");
+                std::fs::write(&recording, encode_recording(&records)).unwrap();
+                train(
+                    TrainOptions {
+                        init: Some(parent.clone()),
+                        corrections: vec![recording],
+                        correction_queries: queries,
+                        ..options(tempfile::tempdir().unwrap().path(), 1, false)
+                    },
+                    &AtomicBool::new(false),
+                    |_| {},
+                )
+                .unwrap_err()
+                .to_string()
+            };
+            let mobile = ActionSpace::mobile_manipulator().names();
+            let err = refused(
+                vec![step("e", 0, CORRECTION, &mobile), outcome("e", true)],
+                None,
+            );
+            assert!(
+                err.contains("action_names") && err.contains("action space"),
+                "{err}"
+            );
+
+            let tabletop = ActionSpace::tabletop().names();
+            let mut other = step("e", 0, CORRECTION, &tabletop);
+            if let Record::Step(r) = &mut other {
+                r.meta.checkpoint = "someone-else".into();
+            }
+            let err = refused(vec![other, outcome("e", true)], None);
+            assert!(err.contains("someone-else"), "{err}");
+
+            // Language corrections are not what the flat action query learns from.
+            let err = refused(
+                vec![step("e", 0, CORRECTION, &tabletop), outcome("e", true)],
+                Some(CorrectionQueries::Action),
+            );
+            assert!(err.contains("no teleoperated steps"), "{err}");
         }
     }
 }

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use rth_models::corrections::{EpisodeOutcome, Record};
 use rth_models::Policy;
 use serde::Serialize;
 
@@ -72,6 +73,15 @@ pub struct ModelView {
     pub modes: Vec<&'static str>,
     /// The robot state values each step must send, in order (empty: none).
     pub state_names: Vec<String>,
+}
+
+/// An episode's reported outcome, as recorded.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeEndedView {
+    pub session_id: String,
+    pub episode_id: String,
+    pub success: bool,
+    pub steps: u64,
 }
 
 pub const MODES: [&str; 4] = ["async", "sync", "fixed_frequency", "flat"];
@@ -227,6 +237,59 @@ impl AppState {
         let session = self.existing_session(session_id)?;
         session.state.lock().expect("not poisoned").correction = None;
         Ok(session.correction_view(Instant::now()))
+    }
+
+    /// Records how the session's current episode ended and waits until the
+    /// record is on disk. `episode_id`, when given, must be that episode.
+    pub async fn end_episode(
+        self: &Arc<Self>,
+        session_id: &str,
+        episode_id: &str,
+        success: bool,
+    ) -> Result<EpisodeEndedView, ServeError> {
+        check_id("episode_id", episode_id, false)?;
+        let session = self.existing_session(session_id)?;
+        let (current, steps) = {
+            let state = session.state.lock().expect("not poisoned");
+            (state.episode_id.clone(), state.step_index)
+        };
+        if !episode_id.is_empty() && episode_id != current {
+            return Err(ServeError::invalid(
+                "episode_id",
+                format!("{episode_id:?} is not the session's current episode ({current:?})"),
+            ));
+        }
+        let outcome = EpisodeOutcome {
+            session_id: session.id.clone(),
+            episode_id: current,
+            success,
+            steps,
+            timestamp_unix_us: crate::step::unix_us(),
+            checkpoint: self.policy.config.name.clone(),
+        };
+        let view = EpisodeEndedView {
+            session_id: outcome.session_id.clone(),
+            episode_id: outcome.episode_id.clone(),
+            success,
+            steps,
+        };
+        self.record(outcome.into(), "episode outcome").await?;
+        tracing::info!(session = %view.session_id, episode = %view.episode_id, success, "episode ended");
+        Ok(view)
+    }
+
+    /// Appends a record to the correction recording on a blocking thread and
+    /// waits for the fsync; `what` names it in the error.
+    pub async fn record(self: &Arc<Self>, record: Record, what: &str) -> Result<(), ServeError> {
+        let app = self.clone();
+        tokio::task::spawn_blocking(move || app.recorder.append(&record))
+            .await
+            .map_err(|e| ServeError::Internal(format!("recording task failed: {e}")))?
+            .map_err(|e| {
+                ServeError::Unavailable(format!(
+                    "the {what} could not be recorded ({e}); it is not acknowledged"
+                ))
+            })
     }
 
     pub fn session(&self, session_id: &str) -> Result<SessionView, ServeError> {

@@ -85,6 +85,7 @@ pub fn raw_step(req: pb::StepRequest) -> Result<RawStep, ServeError> {
         task: req.task,
         client_time_unix_us: req.client_time_unix_us,
         state: req.state,
+        operator_action: req.operator_action,
         resume: req.resume.map(|r| ResumeState {
             step_index: r.step_index,
             next_motion: r.next_motion,
@@ -290,6 +291,23 @@ impl Policy for GrpcService {
             .app
             .clear_correction(&request.into_inner().session_id)?;
         Ok(Response::new(correction_state(view)))
+    }
+
+    async fn end_episode(
+        &self,
+        request: Request<pb::EndEpisodeRequest>,
+    ) -> Result<Response<pb::EpisodeEnded>, Status> {
+        let r = request.into_inner();
+        let ended = self
+            .app
+            .end_episode(&r.session_id, &r.episode_id, r.success)
+            .await?;
+        Ok(Response::new(pb::EpisodeEnded {
+            session_id: ended.session_id,
+            episode_id: ended.episode_id,
+            success: ended.success,
+            steps: ended.steps,
+        }))
     }
 
     async fn get_session(

@@ -70,6 +70,7 @@ pub fn router(
             put(set_correction).delete(clear_correction),
         )
         .route("/v1/sessions/{id}/events", get(events))
+        .route("/v1/sessions/{id}/outcome", post(end_episode))
         .route("/v1/openpi", get(openpi::upgrade))
         .route_layer(middleware::from_fn_with_state(auth, require_token));
     Router::new()
@@ -300,6 +301,8 @@ pub struct StepJson {
     resume: Option<ResumeState>,
     #[serde(default)]
     state: Vec<f32>,
+    #[serde(default)]
+    operator_action: Vec<f32>,
 }
 
 impl StepJson {
@@ -314,6 +317,7 @@ impl StepJson {
             client_time_unix_us: self.client_time_unix_us,
             resume: self.resume,
             state: self.state,
+            operator_action: self.operator_action,
         })
     }
 }
@@ -357,6 +361,7 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
             "period",
             "client_time_unix_us",
             "state",
+            "operator_action",
         ]
         .contains(&name.as_str())
         {
@@ -399,14 +404,15 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
         episode_id: text("episode_id")?,
         mode: Mode::parse(&text("mode")?, period)?,
         client_time_unix_us: number("client_time_unix_us")?,
-        state: state_field(&text("state")?)?,
+        state: number_list("state", &text("state")?)?,
+        operator_action: number_list("operator_action", &text("operator_action")?)?,
         frame: fields.remove("image").map(FrameInput::Encoded),
         resume: None,
     })
 }
 
-/// A multipart `state` field: the values comma-separated (`0.1,-0.2,0.3`).
-fn state_field(text: &str) -> Result<Vec<f32>, ServeError> {
+/// A multipart list field such as `state`: the values comma-separated (`0.1,-0.2,0.3`).
+fn number_list(field: &'static str, text: &str) -> Result<Vec<f32>, ServeError> {
     let text = text.trim();
     if text.is_empty() {
         return Ok(vec![]);
@@ -415,10 +421,7 @@ fn state_field(text: &str) -> Result<Vec<f32>, ServeError> {
         .enumerate()
         .map(|(i, v)| {
             v.trim().parse::<f32>().map_err(|_| {
-                ServeError::invalid(
-                    "state",
-                    format!("value {i} ({:?}) is not a number", v.trim()),
-                )
+                ServeError::invalid(field, format!("value {i} ({:?}) is not a number", v.trim()))
             })
         })
         .collect()
@@ -484,6 +487,23 @@ async fn set_correction(
         free_text: b.free_text,
     })?;
     Ok(Json(view).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OutcomeBody {
+    #[serde(default)]
+    episode_id: String,
+    success: bool,
+}
+
+async fn end_episode(
+    State(s): State<HttpState>,
+    Path(id): Path<String>,
+    JsonBody(b): JsonBody<OutcomeBody>,
+) -> Result<Response, ServeError> {
+    let ended = s.app.end_episode(&id, &b.episode_id, b.success).await?;
+    Ok(Json(ended).into_response())
 }
 
 async fn clear_correction(

@@ -16,6 +16,8 @@ pub const READY: &str = "rth_ready";
 pub const OPENPI_CONNECTIONS: &str = "rth_openpi_connections";
 pub const DECODED_TOKENS: &str = "rth_decoded_tokens_total";
 pub const CORRECTIONS: &str = "rth_corrections_total";
+/// The `kind` label of [`CORRECTIONS`]: how the operator steered the step.
+pub const CORRECTION_KINDS: [&str; 2] = ["language", "teleop"];
 pub const DROPPED_EXPIRED: &str = "rth_dropped_expired_total";
 pub const DROPPED_CANCELLED: &str = "rth_dropped_cancelled_total";
 pub const REJECTED_OVERLOAD: &str = "rth_rejected_overload_total";
@@ -67,8 +69,10 @@ pub fn install() -> PrometheusHandle {
 /// Counters appear in `/metrics` from start-up, at zero with their usual
 /// labels, so a dashboard or an alert on them never sees "no data".
 fn register_at_zero() {
+    for kind in CORRECTION_KINDS {
+        metrics::counter!(CORRECTIONS, "kind" => kind).absolute(0);
+    }
     for name in [
-        CORRECTIONS,
         DECODED_TOKENS,
         DROPPED_EXPIRED,
         DROPPED_CANCELLED,
@@ -135,7 +139,11 @@ fn describe() {
         "Open openpi websocket connections"
     );
     describe_counter!(DECODED_TOKENS, Unit::Count, "Tokens decoded");
-    describe_counter!(CORRECTIONS, Unit::Count, "Corrected steps recorded");
+    describe_counter!(
+        CORRECTIONS,
+        Unit::Count,
+        "Steered steps recorded, by kind (language correction or teleop)"
+    );
     describe_counter!(
         DROPPED_EXPIRED,
         Unit::Count,

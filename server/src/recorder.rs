@@ -12,9 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use anyhow::Context;
-use rth_models::corrections::{
-    encode_record, encode_recording, parse_corrections, CorrectionRecord, MAGIC,
-};
+use rth_models::corrections::{encode_record, encode_recording, parse_corrections, Record, MAGIC};
 
 /// What the recording is written to: a file, or in tests one whose disk fills up.
 pub trait RecordingFile: Write + Seek + Send {
@@ -45,7 +43,7 @@ pub struct CorrectionRecorder {
 
 /// Rewrites the recording with only its readable records, keeping the damaged
 /// file beside it; returns where the damaged copy went.
-fn quarantine(path: &Path, records: &[CorrectionRecord]) -> anyhow::Result<PathBuf> {
+fn quarantine(path: &Path, records: &[Record]) -> anyhow::Result<PathBuf> {
     let stamp = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
@@ -135,7 +133,7 @@ impl CorrectionRecorder {
 
     /// Appends one record and waits until it is on disk. On failure the file
     /// is cut back to its last whole record and the error returned.
-    pub fn append(&self, record: &CorrectionRecord) -> std::io::Result<()> {
+    pub fn append(&self, record: &Record) -> std::io::Result<()> {
         let bytes = encode_record(record);
         let mut a = self.appender.lock().expect("not poisoned");
         let len = a.len;
@@ -162,10 +160,12 @@ impl CorrectionRecorder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rth_models::corrections::{read_corrections, CorrectionMeta};
+    use rth_models::corrections::{
+        read_corrections, CorrectionKind, CorrectionMeta, CorrectionRecord, EpisodeOutcome,
+    };
 
-    fn record(step: u64) -> CorrectionRecord {
-        CorrectionRecord {
+    fn record(step: u64) -> Record {
+        Record::Step(CorrectionRecord {
             meta: CorrectionMeta {
                 session_id: "s".into(),
                 episode_id: "e".into(),
@@ -178,9 +178,18 @@ mod tests {
                 frame_width: 0,
                 frame_height: 0,
                 state: vec![],
+                kind: CorrectionKind::Language,
+                action: vec![],
+                checkpoint: String::new(),
+                action_names: vec![],
             },
             frame: vec![1, 2, 3],
-        }
+        })
+    }
+
+    fn steps(path: &Path) -> Vec<u64> {
+        let log = read_corrections(path).unwrap();
+        log.steps().map(|r| r.meta.step_index).collect()
     }
 
     #[test]
@@ -198,10 +207,8 @@ mod tests {
         assert_eq!(read_corrections(&path).unwrap().records.len(), 2);
         let rec = CorrectionRecorder::open(&path).unwrap();
         rec.append(&record(3)).unwrap();
-        let log = read_corrections(&path).unwrap();
-        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
-        assert_eq!(steps, vec![0, 1, 3]);
-        assert_eq!(log.torn_tail_bytes, 0);
+        assert_eq!(steps(&path), vec![0, 1, 3]);
+        assert_eq!(read_corrections(&path).unwrap().torn_tail_bytes, 0);
     }
 
     /// A file on a disk with `room` bytes left: a write beyond it stores what
@@ -270,9 +277,8 @@ mod tests {
         assert_eq!(std::fs::metadata(&path).unwrap().len(), whole);
         room.store(usize::MAX, Ordering::SeqCst); // space freed
         rec.append(&record(2)).unwrap();
+        assert_eq!(steps(&path), vec![0, 2]);
         let log = read_corrections(&path).unwrap();
-        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
-        assert_eq!(steps, vec![0, 2]);
         assert!(log.damaged.is_empty() && log.torn_tail_bytes == 0);
     }
 
@@ -288,10 +294,8 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         let rec = CorrectionRecorder::open(&path).unwrap();
         rec.append(&record(3)).unwrap();
-        let log = read_corrections(&path).unwrap();
-        let steps: Vec<u64> = log.records.iter().map(|r| r.meta.step_index).collect();
-        assert_eq!(steps, vec![0, 2, 3]);
-        assert!(log.damaged.is_empty());
+        assert_eq!(steps(&path), vec![0, 2, 3]);
+        assert!(read_corrections(&path).unwrap().damaged.is_empty());
         let aside: Vec<_> = std::fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().file_name().into_string().unwrap())

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use candle_core::Tensor;
-use rth_models::corrections::{CorrectionMeta, CorrectionRecord};
+use rth_models::corrections::{CorrectionKind, CorrectionMeta, CorrectionRecord};
 use rth_models::decoding::QueryKind;
 use rth_models::Policy;
 use serde::Serialize;
@@ -423,8 +423,34 @@ async fn step_in_session(
         .collect();
     let correction_active = correction.is_some() && step.mode != Mode::Flat;
 
-    if correction_active {
-        record_correction(app, &step, step_index, &motion_used, &predicted).await?;
+    if let Some(operator_action) = &step.operator_action {
+        let label = |a: &[f32]| {
+            app.policy
+                .labeler
+                .label(a)
+                .map(|m| m.to_string())
+                .map_err(|e| ServeError::Internal(e.to_string()))
+        };
+        let policy_motion = if predicted.is_empty() {
+            label(&action.iter().map(|v| v.value).collect::<Vec<_>>())?
+        } else {
+            predicted.clone()
+        };
+        let steered = StepSteering {
+            kind: CorrectionKind::Teleop,
+            motion: label(operator_action)?,
+            predicted: policy_motion,
+            action: operator_action.clone(),
+        };
+        record_steered_step(app, &step, step_index, steered).await?;
+    } else if correction_active {
+        let steered = StepSteering {
+            kind: CorrectionKind::Language,
+            motion: motion_used.clone(),
+            predicted: predicted.clone(),
+            action: action.iter().map(|v| v.value).collect(),
+        };
+        record_steered_step(app, &step, step_index, steered).await?;
     }
     let next_index = step_index + 1;
     let carried_correction = {
@@ -505,41 +531,58 @@ async fn step_in_session(
     })
 }
 
-/// Appends the corrected step with its frame and waits for the fsync.
-async fn record_correction(
+/// How an operator steered a step: what the recording keeps besides the frame.
+struct StepSteering {
+    kind: CorrectionKind,
+    /// The operator's motion (for teleoperation, its action's label).
+    motion: String,
+    /// What the policy predicted or would have done.
+    predicted: String,
+    /// The action the robot executed.
+    action: Vec<f32>,
+}
+
+/// Appends the steered step with its frame and waits for the fsync.
+async fn record_steered_step(
     app: &Arc<AppState>,
     step: &ValidStep,
     step_index: u64,
-    correction: &str,
-    predicted: &str,
+    steered: StepSteering,
 ) -> Result<(), ServeError> {
     let (format, width, height) = step.frame.describe();
+    let kind = match steered.kind {
+        CorrectionKind::Language => m::CORRECTION_KINDS[0],
+        CorrectionKind::Teleop => m::CORRECTION_KINDS[1],
+    };
     let record = CorrectionRecord {
         meta: CorrectionMeta {
             session_id: step.session_id.clone(),
             episode_id: step.episode_id.clone(),
             step_index,
             task: step.task.clone(),
-            correction: correction.to_string(),
-            predicted_motion: predicted.to_string(),
+            correction: steered.motion,
+            predicted_motion: steered.predicted,
             timestamp_unix_us: unix_us(),
             frame_format: format.to_string(),
             frame_width: width,
             frame_height: height,
             state: step.state.clone(),
+            kind: steered.kind,
+            action: steered.action,
+            checkpoint: app.policy.config.name.clone(),
+            action_names: app
+                .policy
+                .actions
+                .space()
+                .names()
+                .iter()
+                .map(|n| n.to_string())
+                .collect(),
         },
         frame: step.frame.clone().into_bytes(),
     };
-    let app = app.clone();
-    tokio::task::spawn_blocking(move || app.recorder.append(&record))
-        .await
-        .map_err(|e| ServeError::Internal(format!("recording task failed: {e}")))?
-        .map_err(|e| {
-            ServeError::Unavailable(format!(
-                "the corrected step could not be recorded ({e}); it is not acknowledged"
-            ))
-        })?;
-    metrics::counter!(m::CORRECTIONS).increment(1);
+    app.record(record.into(), "corrected step").await?;
+    metrics::counter!(m::CORRECTIONS, "kind" => kind).increment(1);
     Ok(())
 }
 

@@ -142,6 +142,8 @@ pub struct RawStep {
     pub client_time_unix_us: u64,
     pub resume: Option<ResumeState>,
     pub state: Vec<f32>,
+    /// A teleoperator's action for this step (empty: the policy drives).
+    pub operator_action: Vec<f32>,
 }
 
 /// A checked step: ids and task bounded, frame decoded into model pixels.
@@ -156,6 +158,9 @@ pub struct ValidStep {
     pub mode: Mode,
     pub client_time_unix_us: u64,
     pub resume: Option<ResumeState>,
+    /// The action a teleoperator executes instead of the policy's, checked
+    /// against the action space.
+    pub operator_action: Option<Vec<f32>>,
 }
 
 pub fn check_id(field: &'static str, id: &str, required: bool) -> Result<(), ServeError> {
@@ -234,6 +239,36 @@ pub fn check_state(policy: &Policy, state: &[f32]) -> Result<(), ServeError> {
         .map_err(|e| ServeError::from_model("state", e))
 }
 
+/// Checks a teleoperator's action: one finite value per action dimension,
+/// each within the dimension's range.
+pub fn check_operator_action(policy: &Policy, action: &[f32]) -> Result<(), ServeError> {
+    let dims = &policy.config.action_space.dims;
+    if action.len() != dims.len() {
+        return Err(ServeError::invalid(
+            "operator_action",
+            format!(
+                "has {} values; the action space has {} dimensions",
+                action.len(),
+                dims.len()
+            ),
+        ));
+    }
+    for (i, (v, d)) in action.iter().zip(dims).enumerate() {
+        if !(v.is_finite() && (d.low..=d.high).contains(v)) {
+            return Err(ServeError::invalid(
+                "operator_action",
+                format!(
+                    "value {i} ({}) is {v}, outside {}..={}",
+                    d.name.name(),
+                    d.low,
+                    d.high
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 pub fn check_step_index(index: u64) -> Result<(), ServeError> {
     if index > MAX_STEP_INDEX {
         return Err(ServeError::invalid(
@@ -295,6 +330,9 @@ pub fn check_fields(policy: &Policy, raw: &RawStep) -> Result<Mode, ServeError> 
         }
     }
     check_state(policy, &raw.state)?;
+    if !raw.operator_action.is_empty() {
+        check_operator_action(policy, &raw.operator_action)?;
+    }
     Ok(mode)
 }
 
@@ -314,6 +352,7 @@ pub async fn validate_step(policy: &Arc<Policy>, raw: RawStep) -> Result<ValidSt
         mode,
         client_time_unix_us: raw.client_time_unix_us,
         resume: raw.resume,
+        operator_action: Some(raw.operator_action).filter(|a| !a.is_empty()),
     })
 }
 

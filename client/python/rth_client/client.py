@@ -61,23 +61,25 @@ def step_result(r) -> StepResult:
     )
 
 
-def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None):
+def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None, operator_action=None):
     """`state`: the robot state when the frame was taken, in the model's
-    `state_names` order (`model_info()`); a checkpoint that reads one needs it."""
+    `state_names` order (`model_info()`); a checkpoint that reads one needs it.
+    `operator_action`: the action a teleoperator executes at this step instead
+    of the policy's; the server records it with the frame."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
     return pb.StepRequest(
         session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=MODES[mode], period=period,
-        state=encode_state(state),
+        state=encode_vector("state", state), operator_action=encode_vector("operator_action", operator_action),
     )
 
 
-def encode_state(state) -> list[float]:
-    if state is None:
+def encode_vector(name: str, values) -> list[float]:
+    if values is None:
         return []
-    values = np.asarray(state, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
     if values.ndim != 1 or not np.all(np.isfinite(values)):
-        raise ValueError(f"state must be a 1-D sequence of finite numbers, got {values.shape} {values.dtype}")
+        raise ValueError(f"{name} must be a 1-D sequence of finite numbers, got {values.shape} {values.dtype}")
     return [float(v) for v in values]
 
 
@@ -151,9 +153,9 @@ class RthClient:
     def remember(self, response):
         self.states[response.session_id] = response.state
 
-    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None) -> StepResult:
+    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None, operator_action=None) -> StepResult:
         start = time.perf_counter()
-        request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period, state))
+        request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period, state, operator_action))
         r = self._call(self.stub.Step, request, session_id)
         self.remember(r)
         result = step_result(r)
@@ -169,6 +171,11 @@ class RthClient:
             pb.SetCorrectionRequest(session_id=session_id, motion=motion, expire_after_steps=expire_after_steps, expire_after_seconds=expire_after_seconds),
             session_id,
         )
+
+    def end_episode(self, session_id: str, success: bool, episode_id: str = ""):
+        """Records how the session's episode ended (training keeps the
+        corrections of successful episodes only)."""
+        return self._call(self.stub.EndEpisode, pb.EndEpisodeRequest(session_id=session_id, episode_id=episode_id, success=success), session_id)
 
     def clear_correction(self, session_id: str):
         return self._call(self.stub.ClearCorrection, pb.ClearCorrectionRequest(session_id=session_id), session_id)

@@ -17,9 +17,10 @@ one with a large reach never found the object. The table reports the median.
 `--operator scripted` adds a simulated operator (`rth_client.operator`) that
 watches each session and corrects it in language through the correction API
 when the policy's motion disagrees with the scripted expert's: the paper's
-"RT-H + human intervention" setting. The report then counts interventions
-(times the operator took over); the JSON also has correction calls and
-corrected steps per episode.
+"RT-H + human intervention" setting (`--operator teleop` drives the robot with
+the expert's actions instead). The report then counts interventions (times the
+operator took over); the JSON also has correction calls and corrected steps
+per episode, and each episode's outcome is reported to the server.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ import numpy as np
 
 from .cli import add_server_args, connect, friendly_errors, parser
 from .client import MODES
-from .operator import ScriptedOperator
-from .run import run_episode
+from .operator import make_operator
+from .run import add_operator_args, check_operator_args, run_episode
 from .sim import TASKS, TabletopEnv
 
 
@@ -70,8 +71,9 @@ class ReachTracker:
         self.closest = min(self.closest, float(np.linalg.norm(tips - target)))
 
 
-def summarize(task: str, reports, corrections=None, reach_cm=None) -> dict:
+def summarize(task: str, reports, reach_cm=None) -> dict:
     wins = [r for r in reports if r.success]
+    operated = [r for r in reports if r.interventions is not None]
     lo, hi = wilson_interval(len(wins), len(reports))
     ms = [m for r in reports for m in r.client_ms]
     return {
@@ -85,7 +87,8 @@ def summarize(task: str, reports, corrections=None, reach_cm=None) -> dict:
         "latency_p50_ms": float(np.percentile(ms, 50)) if ms else None,
         "latency_p99_ms": float(np.percentile(ms, 99)) if ms else None,
         "steps": len(ms),
-        "interventions_per_episode": float(np.mean(corrections)) if corrections else None,
+        "interventions_per_episode": float(np.mean([r.interventions for r in operated])) if operated else None,
+        "corrected_steps_per_episode": float(np.mean([r.corrected_steps for r in operated])) if operated else None,
         "reach_cm_median": float(np.median(reach_cm)) if reach_cm else None,
     }
 
@@ -124,54 +127,45 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
     ap.add_argument("--max-steps", type=int, default=80, help="steps at most per episode")
-    ap.add_argument("--operator", choices=["none", "scripted"], default="none", help="scripted: correct the policy in language when it disagrees with the expert")
-    ap.add_argument("--patience", type=int, default=2, help="scripted operator: disagreeing steps in a row before it corrects")
-    ap.add_argument("--expire-steps", type=int, default=3, help="scripted operator: each correction expires after this many steps")
+    add_operator_args(ap)
     ap.add_argument("--label", help="name of this run in the table (default: the checkpoint and mode)")
     ap.add_argument("--json", help="write the summary and every episode here")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be at least 1")
+    check_operator_args(ap, args)
 
     client = connect(args)
     info = client.model_info()
-    label = args.label or f"{info.name} ({args.mode}{', scripted corrections' if args.operator == 'scripted' else ''})"
+    operated = args.operator != "none"
+    label = args.label or f"{info.name} ({args.mode}{f', {args.operator} operator' if operated else ''})"
     if not info.trained:
         print(f"note: checkpoint {info.name} is UNTRAINED; expect every episode to fail", file=sys.stderr)
     env = TabletopEnv(image_size=info.image_size)
     rows, episodes = [], []
     started = time.perf_counter()
     for task in args.tasks or list(TASKS):
-        reports, corrections, reaches = [], [], []
+        reports, reaches = [], []
         for k in range(args.episodes):
             session = f"rth-eval-{args.mode}-{args.operator}-{os.getpid()}"
-            operator = ScriptedOperator(client, session, args.patience, args.expire_steps) if args.operator == "scripted" else None
+            operator = make_operator(args.operator, client, session, args.mode, args.patience, args.expire_steps)
             reach = ReachTracker(env)
-
-            def on_step(frame, result, op=operator, reach=reach):
-                reach()
-                if op is not None:
-                    op.review(env, result.step_index)
-
             try:
                 r = run_episode(
                     client, env, task, args.seed + k, session, f"eval-{TASKS[task]}-{args.seed + k}-{time.time_ns()}",
-                    mode=args.mode, max_steps=args.max_steps, hz=0.0, overlap=False, honor_terminate=True, on_step=on_step,
+                    mode=args.mode, max_steps=args.max_steps, hz=0.0, overlap=False, honor_terminate=True,
+                    on_step=lambda frame, result, reach=reach: reach(), operator=operator,
                 )
             finally:
                 if operator:
                     operator.close()
-                    client.clear_correction(session)
             reach()  # the state the last action left
             reports.append(r)
             reaches.append(100 * reach.closest)
             episode = asdict(r)
             episode["reach_cm"] = 100 * reach.closest
-            if operator:
-                corrections.append(operator.interventions)
-                episode.update(interventions=operator.interventions, corrections=operator.corrections, corrected_steps=operator.corrected_steps)
             episodes.append(episode)
-        row = summarize(task, reports, corrections if args.operator == "scripted" else None, reaches)
+        row = summarize(task, reports, reaches)
         rows.append(row)
         print(f"{task!r}: {row['successes']}/{row['episodes']} succeeded ({time.perf_counter() - started:.0f} s so far)", flush=True)
     env.close()

@@ -6,6 +6,15 @@ the next action while the robot executes this one: the control loop runs at
 max(latency, 1/hz) per step instead of latency + 1/hz, and each action is
 computed from a frame one control period old. `--no-overlap` waits for each
 action before sending the next frame (lockstep).
+
+`--operator scripted` adds the scripted operator (`rth_client.operator`): it
+corrects the policy in language when its motion disagrees with the scripted
+expert's, through the real correction API, so the server records the corrected
+steps. `--operator teleop` (for a flat policy, the IWR baseline) drives the
+robot with the expert's actions instead while it intervenes, and the server
+records those. With an operator, every episode's outcome is reported to the
+server (`EndEpisode`) and recorded beside its corrections, and steps run in
+lockstep (the operator judges each step on the scene it was answered for).
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ import numpy as np
 
 from .cli import add_server_args, connect, friendly_errors, parser
 from .client import MODES, RthClient
+from .operator import OPERATORS, make_operator
 from .session import StreamingSession
 from .sim import TASKS, TabletopEnv
 
@@ -36,6 +46,11 @@ class EpisodeReport:
     queue_wait_ms: list[float] = field(default_factory=list)
     batch_sizes: list[int] = field(default_factory=list)
     motions: list[str] = field(default_factory=list)
+    # Set when an operator took part: times it took over, corrections it
+    # sent, and steps it steered.
+    interventions: int | None = None
+    corrections: int | None = None
+    corrected_steps: int | None = None
 
     @property
     def control_hz(self) -> float:
@@ -48,6 +63,7 @@ class EpisodeReport:
             f"seed {self.seed}: {'success' if self.success else 'failure'}, {self.steps} steps"
             f"{' (terminated)' if self.terminated else ''}, latency p50 {lat[0]:.1f} ms p95 {lat[1]:.1f} ms,"
             f" queue {queue:.1f} ms, {self.control_hz:.1f} steps/s"
+            + (f", {self.interventions} interventions ({self.corrected_steps} steps steered)" if self.interventions is not None else "")
         )
 
 
@@ -65,15 +81,20 @@ def run_episode(
     honor_terminate: bool = True,
     on_step=None,
     deadline: float | None = None,
+    operator=None,
 ) -> EpisodeReport:
     """One episode; `hz` > 0 makes each action take 1/hz s of wall clock, as on a robot.
     `on_step(frame, result)` sees each frame with the step whose action is applied to it.
-    The episode also ends at `deadline` (a time.perf_counter() value)."""
+    The episode also ends at `deadline` (a time.perf_counter() value).
+    `operator` (from `rth_client.operator`) reviews every step; the episode then
+    runs in lockstep and its outcome is reported to the server at the end."""
     frame = env.reset(task, seed)
     report = EpisodeReport(task, seed, False, 0, False, 0.0)
+    overlap = overlap and operator is None
     start = time.perf_counter()
     with StreamingSession(client, session_id, task, episode_id=episode_id, mode=mode) as session:
-        pending = session.submit(frame, env.proprio())
+        operator_action = operator.action_for(env) if operator else None
+        pending = session.submit(frame, env.proprio(), operator_action)
         for _ in range(max_steps):
             result = pending.result(client.timeout)
             report.client_ms.append(result.client_ms)
@@ -83,21 +104,28 @@ def run_episode(
             report.steps += 1
             if on_step is not None:
                 on_step(frame, result)
+            action = result.action if operator_action is None else operator_action
+            if operator is not None:
+                operator.review(env, result)
             if overlap:
                 pending = session.submit(frame, env.proprio())
             executing = time.perf_counter()
-            frame = env.step(result.action)
+            frame = env.step(action)
             if hz > 0:
                 time.sleep(max(0.0, executing + 1 / hz - time.perf_counter()))
-            if honor_terminate and result.action[0] >= 0.5:
+            if honor_terminate and action[0] >= 0.5:
                 report.terminated = True
                 break
             if deadline is not None and time.perf_counter() >= deadline:
                 break
             if not overlap:
-                pending = session.submit(frame, env.proprio())
+                operator_action = operator.action_for(env) if operator else None
+                pending = session.submit(frame, env.proprio(), operator_action)
     report.wall_s = time.perf_counter() - start
     report.success = bool(env.success())
+    if operator is not None:
+        client.end_episode(session_id, report.success, episode_id)
+        report.interventions, report.corrections, report.corrected_steps = operator.interventions, operator.corrections, operator.corrected_steps
     return report
 
 
@@ -143,6 +171,19 @@ class GifRecorder:
         self.frames[0].save(path, save_all=True, append_images=self.frames[1:], duration=int(1000 / (hz or 10)), loop=0)
 
 
+def add_operator_args(ap):
+    ap.add_argument("--operator", choices=OPERATORS, default="none", help="scripted: correct the policy in language when it disagrees with the expert; teleop: drive the robot with the expert's actions then (IWR data)")
+    ap.add_argument("--patience", type=int, default=2, help="operator: disagreeing steps in a row before it takes over")
+    ap.add_argument("--expire-steps", type=int, default=3, help="operator: each correction expires after this many steps unless re-sent")
+
+
+def check_operator_args(ap, args):
+    if args.patience < 1 or args.expire_steps < 1:
+        ap.error("--patience and --expire-steps must be at least 1")
+    if args.operator == "scripted" and args.mode == "flat":
+        ap.error("--operator scripted corrects motions, which a flat policy has none of; use --operator teleop")
+
+
 @friendly_errors
 def main(argv=None) -> int:
     ap = parser("Run simulator episodes against a running rth server.")
@@ -153,14 +194,16 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
     ap.add_argument("--max-steps", type=int, default=60, help="steps at most per episode")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate each action takes in wall clock; 0 = as fast as possible")
-    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
+    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes (not with --operator)")
     ap.add_argument("--ignore-terminate", action="store_true", help="run --max-steps steps even when the policy says terminate")
     ap.add_argument("--session-id", default="rth-run", help="the session (robot) id; `rth-console --session` attaches to it")
     ap.add_argument("--gif", help="save a GIF per episode: PATH with {episode} in it, e.g. out/ep{episode}.gif")
+    add_operator_args(ap)
     ap.add_argument("--json", help="write the per-episode reports here")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be at least 1")
+    check_operator_args(ap, args)
     if args.gif and "{episode}" not in args.gif and args.episodes > 1:
         ap.error("--gif needs {episode} in the path when --episodes > 1")
 
@@ -172,11 +215,16 @@ def main(argv=None) -> int:
     reports = []
     for k in range(args.episodes):
         gif = GifRecorder() if args.gif else None
-        r = run_episode(
-            client, env, args.task, args.seed + k, args.session_id, f"{args.session_id}-{int(time.time())}-{k}",
-            mode=args.mode, max_steps=args.max_steps, hz=args.hz, overlap=args.overlap,
-            honor_terminate=not args.ignore_terminate, on_step=gif,
-        )
+        operator = make_operator(args.operator, client, args.session_id, args.mode, args.patience, args.expire_steps)
+        try:
+            r = run_episode(
+                client, env, args.task, args.seed + k, args.session_id, f"{args.session_id}-{TASKS[args.task]}-{args.seed + k}-{time.time_ns()}",
+                mode=args.mode, max_steps=args.max_steps, hz=args.hz, overlap=args.overlap,
+                honor_terminate=not args.ignore_terminate, on_step=gif, operator=operator,
+            )
+        finally:
+            if operator is not None:
+                operator.close()
         print(f"episode {k} {r.summary()}", flush=True)
         if gif:
             path = args.gif.format(episode=k)

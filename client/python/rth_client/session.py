@@ -67,10 +67,13 @@ class StreamingSession:
             if not future.done():
                 future.set_exception(error)
 
-    def submit(self, frame, state=None) -> Future:
+    def submit(self, frame, state=None, operator_action=None) -> Future:
         """Queues a step for `frame` and the robot `state` it was taken in
-        (validated here) and returns a Future of its StepResult."""
-        request = self.client.with_resume(step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period, state))
+        (validated here) and returns a Future of its StepResult.
+        `operator_action`: a teleoperator's action for this step, recorded."""
+        request = self.client.with_resume(
+            step_request(frame, self.task, self.session_id, self.episode_id, self.mode, self.period, state, operator_action)
+        )
         future: Future = Future()
         with self._lock:
             if self._closed:

@@ -208,6 +208,21 @@ struct TrainArgs {
     /// (fresh optimizer and schedule); its record goes into the new config.
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Also learn from this correction recording of `rth-server` (repeatable):
+    /// the steered steps of episodes reported successful, served by the
+    /// --init checkpoint. RT-H learns from language corrections
+    /// (RT-H-Intervene), flat from teleoperated steps (flat-IWR).
+    #[arg(long)]
+    corrections: Vec<PathBuf>,
+    /// Which queries learn from the corrected steps: motion (RT-H-Intervene,
+    /// the default for RT-H), motion,action (RT-H-InterveneAction), or action
+    /// (flat-IWR, the default and only choice for --flat).
+    #[arg(long)]
+    correction_queries: Option<String>,
+    /// Share of each batch's training queries drawn from the corrections (the
+    /// paper's mixture: 4 % corrections to 46 % demonstrations).
+    #[arg(long, default_value_t = rth_models::training::DEFAULT_CORRECTION_SHARE)]
+    correction_share: f64,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
 }

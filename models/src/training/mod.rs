@@ -11,6 +11,7 @@
 //! action MSE, which is the one to ship), `last/` (the latest, with optimizer
 //! state, for `--resume`), `log.jsonl` and `curve.png`.
 
+pub mod corrections;
 pub mod curve;
 pub mod examples;
 pub mod optim;
@@ -30,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{
     fresh_config, load_with_kernels, seeded_weights, write_checkpoint, CheckpointFiles, InitOptions,
 };
-use crate::config::{CheckpointConfig, ParentCheckpoint, TrainingRun};
+use crate::config::{CheckpointConfig, CorrectionsUsed, ParentCheckpoint, TrainingRun};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
 use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN, STATE_MEAN, STATE_STD};
@@ -38,6 +39,7 @@ use crate::nn::Kernels;
 use crate::policy::Policy;
 use crate::vocab::PolicyTokenizer;
 use crate::ActionSpace;
+use corrections::{load_corrections, CorrectionQueries};
 use examples::{Augmentation, Examples};
 use optim::{clip_scale, learning_rate, AdamW, AdamWConfig};
 
@@ -80,8 +82,37 @@ pub struct TrainOptions {
     /// Start from this trained checkpoint's weights, mean frame, architecture
     /// and tokenizer (fine-tuning), with a fresh optimizer and schedule.
     pub init: Option<PathBuf>,
+    /// Correction recordings to co-train on (RT-H-Intervene, flat-IWR).
+    pub corrections: Vec<PathBuf>,
+    /// Which queries learn from them (None: the motion query for RT-H, the
+    /// action query for flat).
+    pub correction_queries: Option<CorrectionQueries>,
+    /// Share of each batch's training queries drawn from the corrections.
+    pub correction_share: f64,
     /// The command line, recorded in the checkpoint's config.
     pub command: String,
+}
+
+/// The paper's mixture (appendix on interventions): corrections are 4 % of
+/// training queries beside 46 % demonstrations and 50 % pre-training data;
+/// without pre-training data here, that is 8 % of the robot queries.
+pub const DEFAULT_CORRECTION_SHARE: f64 = 0.08;
+
+/// The corrected steps a run co-trains on.
+struct CorrectionMix {
+    examples: Examples,
+    queries: CorrectionQueries,
+    /// Corrected steps per optimizer step, on average.
+    steps_per_batch: f64,
+    used: CorrectionsUsed,
+}
+
+/// Steps of one example set in a batch, and which queries they train.
+struct BatchPart<'a> {
+    examples: &'a Examples,
+    steps: Vec<usize>,
+    action: bool,
+    motion: bool,
 }
 
 /// What the loop reports after each optimizer step.
@@ -121,6 +152,11 @@ pub enum Progress<'a> {
         val: usize,
         /// Best validation action MSE so far (infinite for a new run).
         best_val_action_mse: f64,
+    },
+    /// The correction recordings were read.
+    Corrections {
+        steps: usize,
+        episodes: usize,
     },
     Step(&'a LogLine),
     Saved {
@@ -235,65 +271,69 @@ impl Trainer {
     }
 
     /// The loss of one batch: mean cross-entropy of the action tokens, plus
-    /// that of the next-motion tokens (RT-H only). Returns (total, action, motion).
+    /// that of the next-motion tokens where a part trains the motion query.
+    /// Every frame's image is encoded once for all its queries. Returns
+    /// (total, action, motion).
     fn batch_loss(
         &self,
-        examples: &Examples,
-        batch: &[usize],
+        parts: &[BatchPart<'_>],
         rng: &mut StdRng,
     ) -> Result<(Tensor, f64, Option<f64>)> {
         let model = &self.train_model;
         let device = model.device().clone();
-        let pixels = examples.pixels(
-            batch,
-            &self.config.image,
-            &self.opts.augmentation,
-            rng,
-            &device,
-        )?;
-        let states = self
-            .policy
-            .state_tensor(&examples.states(batch), batch.len())?;
+        let mut pixels = vec![];
+        let mut states = vec![];
+        for part in parts {
+            pixels.extend(part.examples.pixels(
+                &part.steps,
+                &self.config.image,
+                &self.opts.augmentation,
+                rng,
+                &device,
+            )?);
+            states.extend(part.examples.states(&part.steps));
+        }
+        let states = self.policy.state_tensor(&states, pixels.len())?;
         let images = model.encode_images(&Tensor::stack(&pixels, 0)?, states.as_ref())?;
-        let mut items: Vec<PrefillItem> = batch
+        // (image, example) of every step in batch order.
+        let steps: Vec<(usize, &examples::Example, &BatchPart)> = parts
             .iter()
-            .zip(&images)
-            .map(|(&i, image)| PrefillItem {
-                image,
-                prompt: if self.opts.flat {
-                    &examples.all[i].flat_prompt
-                } else {
-                    &examples.all[i].action_prompt
-                },
-            })
+            .flat_map(|p| p.steps.iter().map(move |&i| (&p.examples.all[i], p)))
+            .enumerate()
+            .map(|(k, (ex, p))| (k, ex, p))
             .collect();
-        if !self.opts.flat {
-            items.extend(batch.iter().zip(&images).map(|(&i, image)| PrefillItem {
-                image,
-                prompt: &examples.all[i].motion_prompt,
-            }));
+        let mut items: Vec<PrefillItem> = vec![];
+        let mut action_targets: Vec<&[u32]> = vec![];
+        for &(k, ex, _) in steps.iter().filter(|(_, _, p)| p.action) {
+            let prompt = if self.opts.flat {
+                &ex.flat_prompt
+            } else {
+                &ex.action_prompt
+            };
+            items.push(PrefillItem {
+                image: &images[k],
+                prompt,
+            });
+            action_targets.push(&ex.action_tokens);
+        }
+        let mut motion_targets: Vec<&[u32]> = vec![];
+        for &(k, ex, _) in steps.iter().filter(|(_, _, p)| p.motion) {
+            items.push(PrefillItem {
+                image: &images[k],
+                prompt: &ex.motion_prompt,
+            });
+            motion_targets.push(&ex.next_motion_tokens);
         }
         let prefilled: Vec<_> = model.prefill(&items)?.into_iter().map(Arc::new).collect();
-        let b = batch.len();
+        let (action_queries, motion_queries) = prefilled.split_at(action_targets.len());
         let bos = self.policy.tokenizer.bos;
-        let action_targets: Vec<&[u32]> = batch
-            .iter()
-            .map(|&i| examples.all[i].action_tokens.as_slice())
-            .collect();
-        let action_loss = self.sequence_loss(&prefilled[..b], &action_targets, bos, &device)?;
-        if self.opts.flat {
-            let a = action_loss.to_scalar::<f32>()? as f64;
+        let action_loss = self.sequence_loss(action_queries, &action_targets, bos, &device)?;
+        let a = action_loss.to_scalar::<f32>()? as f64;
+        if motion_targets.is_empty() {
             return Ok((action_loss, a, None));
         }
-        let motion_targets: Vec<&[u32]> = batch
-            .iter()
-            .map(|&i| examples.all[i].next_motion_tokens.as_slice())
-            .collect();
-        let motion_loss = self.sequence_loss(&prefilled[b..], &motion_targets, bos, &device)?;
-        let (a, m) = (
-            action_loss.to_scalar::<f32>()? as f64,
-            motion_loss.to_scalar::<f32>()? as f64,
-        );
+        let motion_loss = self.sequence_loss(motion_queries, &motion_targets, bos, &device)?;
+        let m = motion_loss.to_scalar::<f32>()? as f64;
         Ok(((action_loss + motion_loss)?, a, Some(m)))
     }
 
@@ -352,6 +392,7 @@ impl Trainer {
     fn trained_config(
         &self,
         examples: &Examples,
+        corrections: Option<&CorrectionMix>,
         state: &RunState,
         split: (usize, usize),
     ) -> CheckpointConfig {
@@ -362,6 +403,16 @@ impl Trainer {
         let from = match &self.parent {
             Some(parent) => format!(", fine-tuned from {} ({})", parent.name, parent.path),
             None => String::new(),
+        };
+        let from = match corrections {
+            Some(c) => format!(
+                "{from}, with {} corrected steps of {} successful episodes ({} queries, {:.0} % of each batch)",
+                c.examples.all.len(),
+                c.examples.episodes.len(),
+                c.used.queries,
+                100.0 * c.used.share
+            ),
+            None => from,
         };
         config.training = format!(
             "TRAINED by `rth-models train` ({objective}) on {} scripted-expert steps of the MuJoCo tabletop{from}; weights of step {} of {}",
@@ -383,6 +434,7 @@ impl Trainer {
             val_episodes: split.1,
             wall_seconds: state.elapsed_secs,
             initialized_from: self.parent.clone(),
+            corrections: corrections.map(|c| c.used.clone()),
         });
         config
     }
@@ -498,6 +550,45 @@ fn spread(idx: &[usize], n: usize) -> Vec<usize> {
         return idx.to_vec();
     }
     (0..n).map(|k| idx[k * idx.len() / n]).collect()
+}
+
+/// The corrected steps to co-train on, and how many per batch make them
+/// `correction_share` of the batch's training queries.
+fn correction_mix(opts: &TrainOptions, policy: &Policy) -> Result<Option<CorrectionMix>> {
+    if opts.corrections.is_empty() {
+        return Ok(None);
+    }
+    let queries = opts.correction_queries.unwrap_or(if opts.flat {
+        CorrectionQueries::Action
+    } else {
+        CorrectionQueries::Motion
+    });
+    if opts.flat && queries.motion() {
+        return Err(ModelError::InvalidConfig(
+            "--correction-queries: a flat run has no motion query; use action".into(),
+        ));
+    }
+    let share = opts.correction_share;
+    if !(share > 0.0 && share < 1.0) {
+        return Err(ModelError::InvalidConfig(format!(
+            "--correction-share {share}: must be above 0 and below 1"
+        )));
+    }
+    let (examples, recordings) = load_corrections(&opts.corrections, policy, queries)?;
+    let demo_queries = if opts.flat { 1.0 } else { 2.0 } * opts.batch_frames as f64;
+    Ok(Some(CorrectionMix {
+        examples,
+        queries,
+        steps_per_batch: share / (1.0 - share) * demo_queries / queries.per_step() as f64,
+        used: CorrectionsUsed {
+            queries: serde_json::to_value(queries)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
+            share,
+            recordings,
+        },
+    }))
 }
 
 /// Runs (or resumes) a training run; `stop` ends it early with a loadable `last/`.
@@ -625,6 +716,13 @@ pub fn train(
         trainer.set_fixed(STATE_MEAN, &Tensor::new(mean, &Device::Cpu)?)?;
         trainer.set_fixed(STATE_STD, &Tensor::new(std, &Device::Cpu)?)?;
     }
+    let corrections = correction_mix(&opts, &trainer.policy)?;
+    if let Some(c) = &corrections {
+        progress(Progress::Corrections {
+            steps: c.examples.all.len(),
+            episodes: c.examples.episodes.len(),
+        });
+    }
     let split = (
         episodes_of(&examples, &train_idx),
         episodes_of(&examples, &val_idx),
@@ -651,7 +749,7 @@ pub fn train(
 
     let save_last = |trainer: &Trainer, state: &RunState| -> Result<()> {
         let dir = opts.out.join(LAST_DIR);
-        let mut config = trainer.trained_config(&examples, state, split);
+        let mut config = trainer.trained_config(&examples, corrections.as_ref(), state, split);
         config.training = format!(
             "in training: step {} of {} (`rth-models train --resume` continues it)",
             state.step, opts.steps
@@ -680,7 +778,26 @@ pub fn train(
         let batch: Vec<usize> = (0..opts.batch_frames)
             .map(|_| train_idx[rng.random_range(0..train_idx.len())])
             .collect();
-        let (loss, action_loss, motion_loss) = trainer.batch_loss(&examples, &batch, &mut rng)?;
+        let mut parts = vec![BatchPart {
+            examples: &examples,
+            steps: batch,
+            action: true,
+            motion: !opts.flat,
+        }];
+        if let Some(c) = &corrections {
+            // Whole steps on average `steps_per_batch`: the rounding is random.
+            let whole = c.steps_per_batch.floor();
+            let n = whole as usize + usize::from(rng.random_bool(c.steps_per_batch - whole));
+            let n_all = c.examples.all.len();
+            parts.push(BatchPart {
+                examples: &c.examples,
+                steps: (0..n).map(|_| rng.random_range(0..n_all)).collect(),
+                action: c.queries.action(),
+                motion: c.queries.motion(),
+            });
+        }
+        let frames: usize = parts.iter().map(|p| p.steps.len()).sum();
+        let (loss, action_loss, motion_loss) = trainer.batch_loss(&parts, &mut rng)?;
         let total = loss.to_scalar::<f32>()? as f64;
         if !total.is_finite() {
             return Err(ModelError::InvalidConfig(format!(
@@ -701,7 +818,7 @@ pub fn train(
             .optimizer
             .step(&grads, lr, clip_scale(norm, opts.max_grad_norm))?;
         state.step += 1;
-        window.1 += batch.len();
+        window.1 += frames;
         let rate = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
         if window.0.elapsed().as_secs() >= 30 {
             window = (Instant::now(), 0);
@@ -737,7 +854,7 @@ pub fn train(
                 state.best_val_action_mse = mse;
                 state.best_step = state.step;
                 let dir = opts.out.join(BEST_DIR);
-                let config = trainer.trained_config(&examples, &state, split);
+                let config = trainer.trained_config(&examples, corrections.as_ref(), &state, split);
                 replace_dir(&dir, |tmp| {
                     write_checkpoint(tmp, &config, &trainer.tokenizer_json, &trainer.weights())
                 })?;
@@ -767,7 +884,7 @@ pub fn train(
     if best_dir.join(crate::checkpoint::CONFIG_FILE).is_file() && !interrupted {
         let files = CheckpointFiles::read_dir(&best_dir)?;
         let weights = candle_core::safetensors::load_buffer(&files.weights, &Device::Cpu)?;
-        let config = trainer.trained_config(&examples, &state, split);
+        let config = trainer.trained_config(&examples, corrections.as_ref(), &state, split);
         write_checkpoint(&best_dir, &config, &trainer.tokenizer_json, &weights)?;
         load_with_kernels(
             &CheckpointFiles::read_dir(&best_dir)?,

@@ -137,6 +137,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         client_time_unix_us: 0,
         resume: None,
         state,
+        operator_action: vec![],
     };
     check_deadline(&s.app, s.app.default_deadline)?;
     let valid = validate_step(&s.app.policy, raw).await?;

@@ -12,6 +12,7 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow, OfflineReport};
 use rth_models::threads::model_thread_pool;
+use rth_models::training::corrections::CorrectionQueries;
 use rth_models::training::examples::{Augmentation, Examples};
 use rth_models::training::{curve::write_curve, read_log, train as run_training};
 use rth_models::training::{Progress, TrainOptions, LOG_FILE};
@@ -72,6 +73,13 @@ pub fn train(args: TrainArgs) -> Result<()> {
         keypoints: args.keypoints,
         resume: args.resume,
         init: args.init.clone(),
+        corrections: args.corrections.clone(),
+        correction_queries: args
+            .correction_queries
+            .as_deref()
+            .map(CorrectionQueries::parse)
+            .transpose()?,
+        correction_share: args.correction_share,
         command: std::env::args()
             .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
             .collect::<Vec<_>>()
@@ -97,6 +105,9 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let outcome = pool.install(|| {
         run_training(opts, &stop, |p| match p {
             Progress::Loading { steps } => say(format!("loading: {steps} steps")),
+            Progress::Corrections { steps, episodes } => say(format!(
+                "corrections: {steps} corrected steps of {episodes} successful episodes"
+            )),
             Progress::Started {
                 total_steps,
                 from_step,
