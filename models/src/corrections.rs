@@ -244,7 +244,47 @@ fn decode_payload(payload: &[u8]) -> std::result::Result<Record, String> {
     })
 }
 
+/// A recording at a glance (`rth-models corrections`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RecordingSummary {
+    pub language_steps: usize,
+    pub teleop_steps: usize,
+    /// Episodes with at least one steered step.
+    pub episodes: usize,
+    pub successful_episodes: usize,
+    pub failed_episodes: usize,
+    /// Steered steps of episodes reported successful: what training uses.
+    pub successful_steps: usize,
+    pub checkpoints: Vec<String>,
+    pub torn_tail_bytes: u64,
+    pub damaged_bytes: u64,
+}
+
 impl CorrectionLog {
+    pub fn summary(&self) -> RecordingSummary {
+        let outcomes = self.outcomes();
+        let kind_count = |k| self.steps().filter(|s| s.meta.kind == k).count();
+        let episodes: std::collections::BTreeSet<_> = self
+            .steps()
+            .map(|s| (s.meta.session_id.as_str(), s.meta.episode_id.as_str()))
+            .collect();
+        let mut checkpoints: Vec<String> =
+            self.steps().map(|s| s.meta.checkpoint.clone()).collect();
+        checkpoints.sort();
+        checkpoints.dedup();
+        RecordingSummary {
+            language_steps: kind_count(CorrectionKind::Language),
+            teleop_steps: kind_count(CorrectionKind::Teleop),
+            episodes: episodes.len(),
+            successful_episodes: outcomes.values().filter(|o| o.success).count(),
+            failed_episodes: outcomes.values().filter(|o| !o.success).count(),
+            successful_steps: self.successful_steps().0.len(),
+            checkpoints,
+            torn_tail_bytes: self.torn_tail_bytes,
+            damaged_bytes: self.damaged.iter().map(|(_, n)| n).sum(),
+        }
+    }
+
     /// The corrected steps, in recording order.
     pub fn steps(&self) -> impl Iterator<Item = &CorrectionRecord> {
         self.records.iter().filter_map(|r| match r {
@@ -412,6 +452,19 @@ mod tests {
         let (kept, dropped) = log.successful_steps();
         let kept: Vec<u64> = kept.iter().map(|r| r.meta.step_index).collect();
         assert_eq!((kept, dropped), (vec![0, 3], 2));
+        let summary = log.summary();
+        assert_eq!(
+            (
+                summary.language_steps,
+                summary.episodes,
+                summary.successful_steps
+            ),
+            (4, 3, 2)
+        );
+        assert_eq!(
+            (summary.successful_episodes, summary.failed_episodes),
+            (1, 1)
+        );
     }
 
     #[test]

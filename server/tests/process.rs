@@ -1,6 +1,7 @@
 //! The `rth-server` binary as a process on 127.0.0.1: out of file
 //! descriptors it backs off instead of spinning and recovers; on SIGTERM it
-//! finishes the step in flight, keeps the recording, and exits 0.
+//! finishes the step in flight, keeps the recording, and exits 0; on SIGKILL
+//! every acknowledged record is already on disk.
 
 use std::io::Cursor;
 use std::net::{SocketAddr, TcpListener};
@@ -217,5 +218,37 @@ async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
     };
     assert!(status.success(), "exit status {status}");
     let records = rth_models::corrections::read_corrections(&server.corrections).unwrap();
-    assert_eq!(records.records.len(), 1);
+    assert_eq!(records.steps().count(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_acknowledged_episode_outcome_survives_kill_9() {
+    let mut server = ServerProcess::start(1024, &[]).await;
+    let mut client = PolicyClient::connect(format!("http://{}", server.grpc))
+        .await
+        .unwrap();
+    client
+        .set_correction(pb::SetCorrectionRequest {
+            session_id: "robot".into(),
+            motion: "move arm up".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    client.step(step("robot")).await.unwrap();
+    client
+        .end_episode(pb::EndEpisodeRequest {
+            session_id: "robot".into(),
+            episode_id: "ep-1".into(),
+            success: true,
+        })
+        .await
+        .unwrap();
+    server.child.kill().unwrap(); // SIGKILL: no shutdown path runs
+    server.child.wait().unwrap();
+    let log = rth_models::corrections::read_corrections(&server.corrections).unwrap();
+    let (kept, unsuccessful) = log.successful_steps();
+    assert_eq!((kept.len(), unsuccessful), (1, 0));
+    assert_eq!(log.outcomes().len(), 1);
+    assert_eq!(log.torn_tail_bytes, 0);
 }

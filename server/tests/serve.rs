@@ -10,6 +10,7 @@ use tonic::Code;
 
 mod common;
 use common::{TestServer, HOME_STATE};
+use rth_models::corrections::{read_corrections, CorrectionKind, Record};
 
 fn png(w: u32, h: u32, shade: u8) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 ^ shade, y as u8, shade]));
@@ -273,12 +274,15 @@ async fn corrections_steer_expire_and_are_recorded_with_their_frames() {
     assert!(event.correction_active);
     assert_eq!(event.motion_used, "move arm left");
 
-    let log =
-        rth_models::corrections::read_corrections(&t.dir.path().join("corrections.rthc")).unwrap();
-    assert_eq!(log.records.len(), 2);
-    assert_eq!(log.records[0].meta.correction, "move arm left");
-    assert_eq!(log.records[0].frame, png(64, 48, 3));
-    assert_eq!(log.records[0].meta.step_index, 1);
+    let log = read_corrections(&t.dir.path().join("corrections.rthc")).unwrap();
+    let steps: Vec<_> = log.steps().collect();
+    assert_eq!(steps.len(), 2);
+    assert_eq!(steps[0].meta.correction, "move arm left");
+    assert_eq!(steps[0].frame, png(64, 48, 3));
+    assert_eq!(steps[0].meta.step_index, 1);
+    assert_eq!(steps[0].meta.kind, CorrectionKind::Language);
+    assert_eq!(steps[0].meta.action.len(), 8, "the executed action is kept");
+    assert_eq!(steps[0].meta.checkpoint, "rth-tabletop");
 
     let err = c
         .set_correction(pb::SetCorrectionRequest {
@@ -305,6 +309,147 @@ async fn corrections_steer_expire_and_are_recorded_with_their_frames() {
         left += 1;
         assert!(left <= 2, "the watch stream did not end");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn teleoperated_steps_and_episode_outcomes_are_recorded() {
+    let t = TestServer::start(|_| {}).await;
+    let mut c = t.grpc().await;
+    let operator = vec![0.0, 0.0, 0.05, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let r = c
+        .step(pb::StepRequest {
+            operator_action: operator.clone(),
+            ..step_req("tele", pb::QueryingMode::Flat)
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.action.len(), 8, "the policy still answers");
+
+    // Wrong length, out of range, not a number: refused by name, nothing recorded.
+    for (bad, says) in [
+        (vec![0.0; 3], "3 values"),
+        (vec![0.0, 9.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "outside"),
+        (vec![f32::NAN; 8], "outside"),
+    ] {
+        let err = c
+            .step(pb::StepRequest {
+                operator_action: bad,
+                ..step_req("tele", pb::QueryingMode::Flat)
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument);
+        assert!(
+            err.message().contains("operator_action") && err.message().contains(says),
+            "{}",
+            err.message()
+        );
+    }
+    let http = reqwest::Client::new();
+    let body = serde_json::json!({
+        "task": "pick the red cube",
+        "episode_id": "ep-1",
+        "mode": "flat",
+        "image_base64": base64::engine::general_purpose::STANDARD.encode(png(64, 48, 3)),
+        "state": HOME_STATE,
+        "operator_action": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0],
+    });
+    let resp = http
+        .post(t.url("/v1/sessions/tele/step"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 400);
+    assert!(resp.text().await.unwrap().contains("operator_action"));
+
+    let ended = c
+        .end_episode(pb::EndEpisodeRequest {
+            session_id: "tele".into(),
+            episode_id: String::new(),
+            success: true,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (ended.episode_id.as_str(), ended.success, ended.steps),
+        ("ep-1", true, 1)
+    );
+    let err = c
+        .end_episode(pb::EndEpisodeRequest {
+            session_id: "tele".into(),
+            episode_id: "ep-0".into(),
+            success: true,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("episode_id"), "{}", err.message());
+    let err = c
+        .end_episode(pb::EndEpisodeRequest {
+            session_id: "nobody".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    let resp = http
+        .post(t.url("/v1/sessions/tele/outcome"))
+        .json(&serde_json::json!({ "success": false }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let json: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(
+        (json["success"].as_bool(), json["steps"].as_u64()),
+        (Some(false), Some(1))
+    );
+    let resp = http
+        .post(t.url("/v1/sessions/tele/outcome"))
+        .json(&serde_json::json!({ "succes": true }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 400);
+
+    let log = read_corrections(&t.dir.path().join("corrections.rthc")).unwrap();
+    let [Record::Step(step), Record::Outcome(won), Record::Outcome(lost)] = &log.records[..] else {
+        panic!(
+            "one teleoperated step, then two outcomes: {:?}",
+            log.records.len()
+        );
+    };
+    assert_eq!(step.meta.kind, CorrectionKind::Teleop);
+    assert_eq!(step.meta.action, operator);
+    assert_eq!(
+        step.meta.correction, "move arm left",
+        "the operator's action, labeled"
+    );
+    assert!(
+        !step.meta.predicted_motion.is_empty(),
+        "the policy's action, labeled"
+    );
+    assert_eq!(step.frame, png(64, 48, 3));
+    assert!(won.success && !lost.success);
+    let (kept, dropped) = log.successful_steps();
+    assert_eq!(
+        (kept.len(), dropped),
+        (0, 1),
+        "the last outcome reported counts"
+    );
+    let metrics = reqwest::get(t.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(
+        metric_value(&metrics, "rth_corrections_total{kind=\"teleop\"}"),
+        1.0
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -146,9 +146,11 @@ class ScriptedOperator(_Operator):
         return decision.motion
 
     def close(self):
+        """Stops watching and clears any correction it left set."""
         self._call.cancel()
         self._reader.join(timeout=self.timeout)
-        self.client.clear_correction(self.session_id)
+        if self.rule.active:
+            self.client.clear_correction(self.session_id)
 
 
 class TeleopOperator(_Operator):

@@ -107,7 +107,8 @@ def run_episode(
             action = result.action if operator_action is None else operator_action
             if operator is not None:
                 operator.review(env, result)
-            if overlap:
+            more = report.steps < max_steps
+            if overlap and more:
                 pending = session.submit(frame, env.proprio())
             executing = time.perf_counter()
             frame = env.step(action)
@@ -117,6 +118,8 @@ def run_episode(
                 report.terminated = True
                 break
             if deadline is not None and time.perf_counter() >= deadline:
+                break
+            if not more:
                 break
             if not overlap:
                 operator_action = operator.action_for(env) if operator else None

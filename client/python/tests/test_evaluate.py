@@ -67,7 +67,7 @@ def test_the_scripted_operator_corrects_through_the_real_api(server):
     seen = []
 
     def check(frame, result):
-        sent = operator.review(env, result.step_index)
+        sent = operator.review(env, result)
         info = server.stub.GetSession(pb.GetSessionRequest(session_id=session))
         if sent is not None:
             assert info.correction.active and info.correction.motion == sent

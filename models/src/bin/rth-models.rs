@@ -71,6 +71,10 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         show: usize,
     },
+    /// Summarize a correction recording of `rth-server --corrections` as JSON:
+    /// steered steps by kind, episodes and their reported outcomes, and the
+    /// steps training would use.
+    Corrections { recording: PathBuf },
     /// Train a checkpoint on rth-dataset/1 directories: both RT-H queries, or
     /// the flat RT-2 baseline with --flat. Writes OUT/best (ship this), OUT/last,
     /// OUT/log.jsonl and OUT/curve.png; Ctrl-C stops with a resumable OUT/last.
@@ -308,6 +312,13 @@ fn main() -> Result<()> {
                     .with_context(|| format!("line {}", n + 1))?;
                 println!("{}", json!({"motion": motion.to_string()}));
             }
+        }
+        Command::Corrections { recording } => {
+            if !recording.is_file() {
+                anyhow::bail!("{}: no such correction recording", recording.display());
+            }
+            let log = rth_models::corrections::read_corrections(&recording)?;
+            println!("{}", serde_json::to_string_pretty(&log.summary())?);
         }
         Command::Dataset { dir, show } => {
             let dataset = Dataset::open(&dir)?;
