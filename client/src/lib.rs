@@ -38,6 +38,9 @@ pub struct StepArgs {
     /// The robot state when the frame was taken, in the model's
     /// `state_names` order (`GetModel`); empty sends none.
     pub state: Vec<f32>,
+    /// A teleoperator's action for this step, which the server records with
+    /// the frame; empty: the policy drives.
+    pub operator_action: Vec<f32>,
 }
 
 impl StepArgs {
@@ -52,6 +55,7 @@ impl StepArgs {
             deadline: None,
             resume: None,
             state: vec![],
+            operator_action: vec![],
         }
     }
 
@@ -70,6 +74,7 @@ impl StepArgs {
                 .map_or(0, |d| d.as_micros() as u64),
             resume: self.resume,
             state: self.state,
+            operator_action: self.operator_action,
         }
     }
 }
@@ -269,6 +274,23 @@ impl Client {
             },
         )?;
         Ok(self.inner.clear_correction(r).await?.into_inner())
+    }
+
+    /// Records how the session's current episode ended.
+    pub async fn end_episode(
+        &mut self,
+        session_id: &str,
+        success: bool,
+    ) -> Result<pb::EpisodeEnded, Status> {
+        let r = self.session_request(
+            session_id,
+            pb::EndEpisodeRequest {
+                session_id: session_id.into(),
+                episode_id: String::new(),
+                success,
+            },
+        )?;
+        Ok(self.inner.end_episode(r).await?.into_inner())
     }
 
     pub async fn session(&mut self, session_id: &str) -> Result<pb::SessionInfo, Status> {

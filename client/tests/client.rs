@@ -72,7 +72,18 @@ async fn client_round_trips() {
         2
     );
     assert!(!c.clear_correction("cli").await.unwrap().active);
+    let teleop = StepArgs {
+        operator_action: vec![0.0, 0.0, 0.04, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ..home_step("cli")
+    };
+    assert_eq!(c.step(teleop).await.unwrap().action.len(), 8);
+    let ended = c.end_episode("cli", true).await.unwrap();
+    assert_eq!((ended.success, ended.steps), (true, 4));
     server.shutdown().await;
+    let log = rth_models::corrections::read_corrections(&dir.path().join("c.rthc")).unwrap();
+    let summary = log.summary();
+    assert_eq!((summary.language_steps, summary.teleop_steps), (1, 1));
+    assert_eq!(summary.successful_steps, 2);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -161,7 +161,7 @@ impl CorrectionRecorder {
 mod tests {
     use super::*;
     use rth_models::corrections::{
-        read_corrections, CorrectionKind, CorrectionMeta, CorrectionRecord, EpisodeOutcome,
+        read_corrections, CorrectionKind, CorrectionMeta, CorrectionRecord,
     };
 
     fn record(step: u64) -> Record {

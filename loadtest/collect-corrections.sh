@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Collects correction recordings through the real server, as in
+# loadtest/RESULTS.md ("Learning from corrections"): the shipped RT-H checkpoint
+# corrected in language by the scripted operator (OUT/rth.rthc), and the shipped
+# flat checkpoint teleoperated by it with the same rule (OUT/flat.rthc), EPISODES
+# episodes of each task from seed SEED (keep it apart from the evaluation seeds
+# 0..49), both at once. Each episode's outcome is recorded beside its corrections.
+#
+#   loadtest/collect-corrections.sh [EPISODES_PER_TASK] [SEED] [OUT_DIR]
+#
+# Then: rth-models corrections OUT/rth.rthc, and rth-models train --corrections
+# (README, "Learning from corrections"). Servers listen on 127.0.0.1 only.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+EPISODES="${1:-30}"
+SEED="${2:-1000}"
+OUT="${3:-loadtest/out/corrections}"
+source loadtest/servers.sh
+
+start rth 50371 8371
+start flat 50372 8372 --checkpoint models/checkpoints/rth-tabletop-flat
+
+collect() { # name server mode operator
+  local name=$1 server=$2 mode=$3 operator=$4
+  for task in "pick the red cube" "push the red cube left" "knock the blue cylinder over" \
+      "move the green cube near the blue cube" "place the red cube on the plate"; do
+    .venv/bin/rth-run --server "$server" --session-id "collect-$name" --task "$task" --mode "$mode" \
+      --operator "$operator" --episodes "$EPISODES" --seed "$SEED" --hz 0 --max-steps 80 \
+      --json "$OUT/$name-${task// /_}.json" | tail -n 1
+  done
+}
+collect rth 127.0.0.1:50371 async scripted > "$OUT/rth.out" &
+language=$!
+collect flat 127.0.0.1:50372 flat teleop > "$OUT/flat.out"
+wait "$language"
+cat "$OUT/rth.out" "$OUT/flat.out"
+for name in rth flat; do
+  echo "== $OUT/$name.rthc"
+  target/release/rth-models corrections "$OUT/$name.rthc"
+done
