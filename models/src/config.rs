@@ -239,7 +239,11 @@ pub struct CorrectionsUsed {
     /// `motion` (RT-H-Intervene), `motion_and_action` (RT-H-InterveneAction)
     /// or `action` (flat-IWR).
     pub queries: String,
-    /// Share of each batch's training queries drawn from the corrections.
+    /// `next_step` or `steered`: which correction labels a frame for the motion query.
+    pub labels: String,
+    /// How many times as often a corrected step was drawn as a demonstration step.
+    pub weight: f64,
+    /// The share of each batch's training queries that came from the corrections.
     pub share: f64,
     pub recordings: Vec<CorrectionData>,
 }

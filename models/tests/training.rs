@@ -165,7 +165,8 @@ mod runs {
             init: None,
             corrections: vec![],
             correction_queries: None,
-            correction_share: rth_models::training::DEFAULT_CORRECTION_SHARE,
+            correction_weight: rth_models::training::DEFAULT_CORRECTION_WEIGHT,
+            correction_labels: rth_models::training::corrections::MotionLabels::NextStep,
             command: "test".into(),
         }
     }
@@ -619,7 +620,7 @@ mod runs {
             let fine_tune = |out: &Path, corrections: Vec<PathBuf>| TrainOptions {
                 init: Some(parent.clone()),
                 corrections,
-                correction_share: 0.5,
+                correction_weight: 20.0,
                 eval_every: 30,
                 ..options(out, 30, false)
             };
@@ -650,7 +651,7 @@ mod runs {
             assert_eq!(predicted_motion(&best), CORRECTION);
             let policy = load_policy_dir(&best, &Device::Cpu).unwrap();
             let used = policy.config.training_run.unwrap().corrections.unwrap();
-            assert_eq!((used.queries.as_str(), used.share), ("motion", 0.5));
+            assert_eq!((used.queries.as_str(), used.weight), ("motion", 20.0));
             assert_eq!(
                 (
                     used.recordings[0].steps,

@@ -223,10 +223,15 @@ struct TrainArgs {
     /// (flat-IWR, the default and only choice for --flat).
     #[arg(long)]
     correction_queries: Option<String>,
-    /// Share of each batch's training queries drawn from the corrections (the
-    /// paper's mixture: 4 % corrections to 46 % demonstrations).
-    #[arg(long, default_value_t = rth_models::training::DEFAULT_CORRECTION_SHARE)]
-    correction_share: f64,
+    /// How many times as often a corrected step is drawn as a demonstration
+    /// step (the paper's appendix: 50).
+    #[arg(long, default_value_t = rth_models::training::DEFAULT_CORRECTION_WEIGHT)]
+    correction_weight: f64,
+    /// The motion query's label for a corrected frame: next (the next step's
+    /// correction when it was corrected too, as asynchronous querying uses the
+    /// motion one step later) or steered (the frame's own correction).
+    #[arg(long, default_value = "next")]
+    correction_labels: String,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
 }

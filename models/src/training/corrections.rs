@@ -2,8 +2,13 @@
 //! from corrections (RT-H paper, section 3.4 and the appendix on
 //! interventions):
 //!
-//! - RT-H-Intervene trains the motion query on language corrections: the
-//!   correction is the label for the frame it steered.
+//! - RT-H-Intervene trains the motion query on language corrections. With
+//!   asynchronous querying the motion query's answer for a frame is the motion
+//!   of the *next* step (as in the demonstrations), so by default a corrected
+//!   frame is labeled with the correction of the step after it when that step
+//!   was corrected too, and with its own correction otherwise
+//!   ([`MotionLabels::NextStep`]); [`MotionLabels::Steered`] labels every frame
+//!   with the correction that steered it.
 //! - RT-H-InterveneAction also trains the action query on those steps, on the
 //!   action the robot executed under the correction.
 //! - flat-IWR trains the flat action query on teleoperated steps, on the
@@ -79,6 +84,28 @@ fn refuse(path: &Path, reason: String) -> ModelError {
     }
 }
 
+/// Which correction labels a corrected frame for the motion query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionLabels {
+    /// The correction of the next step, when it was corrected (else its own).
+    NextStep,
+    /// The correction that steered the frame's own step.
+    Steered,
+}
+
+impl MotionLabels {
+    pub fn parse(text: &str) -> Result<Self> {
+        match text {
+            "next" | "next_step" => Ok(Self::NextStep),
+            "steered" => Ok(Self::Steered),
+            other => Err(ModelError::InvalidConfig(format!(
+                "--correction-labels {other:?}: use next or steered"
+            ))),
+        }
+    }
+}
+
 /// Checks that `record` was served by `policy`'s checkpoint in its action space.
 fn check_origin(path: &Path, record: &CorrectionRecord, policy: &Policy) -> Result<()> {
     let m = &record.meta;
@@ -146,11 +173,12 @@ fn frame_pixels(path: &Path, record: &CorrectionRecord, size: usize) -> Result<V
     Ok(img.into_raw())
 }
 
-/// One corrected step as an example: the correction is both the motion its
-/// action query ran on and the motion query's target for its frame.
+/// One corrected step as an example: its correction is the motion its action
+/// query ran on, and `label` the motion query's target for its frame.
 fn example(
     path: &Path,
     record: &CorrectionRecord,
+    label: &str,
     policy: &Policy,
     queries: CorrectionQueries,
     episode: usize,
@@ -188,12 +216,16 @@ fn example(
             policy.config.state_names.join(", ")
         )));
     }
-    let motion = policy
-        .labeler
-        .parse(&m.correction)
-        .map_err(|e| at(format!("correction {:?}: {e}", m.correction)))?
-        .to_string();
-    let mut next_motion_tokens = policy.tokenizer.encode(&motion)?;
+    let parse = |text: &str| {
+        policy
+            .labeler
+            .parse(text)
+            .map(|p| p.to_string())
+            .map_err(|e| at(format!("correction {text:?}: {e}")))
+    };
+    let motion = parse(&m.correction)?;
+    let next_motion = parse(label)?;
+    let mut next_motion_tokens = policy.tokenizer.encode(&next_motion)?;
     next_motion_tokens.push(policy.tokenizer.eos);
     Ok(Example {
         episode,
@@ -206,10 +238,37 @@ fn example(
         action_prompt: policy.action_prompt(&m.task, &motion)?,
         flat_prompt: policy.flat_prompt(&m.task)?,
         next_motion_tokens,
-        next_motion: motion.clone(),
+        next_motion,
         motion,
         task: m.task.clone(),
     })
+}
+
+/// The motion query's target for each of `records`' frames.
+fn motion_targets<'a>(records: &[&'a CorrectionRecord], labels: MotionLabels) -> Vec<&'a str> {
+    let by_step: HashMap<(&str, &str, u64), &str> = records
+        .iter()
+        .map(|r| {
+            let m = &r.meta;
+            let key = (m.session_id.as_str(), m.episode_id.as_str(), m.step_index);
+            (key, m.correction.as_str())
+        })
+        .collect();
+    records
+        .iter()
+        .map(|r| {
+            let m = &r.meta;
+            let next = (
+                m.session_id.as_str(),
+                m.episode_id.as_str(),
+                m.step_index + 1,
+            );
+            match labels {
+                MotionLabels::NextStep => by_step.get(&next).copied().unwrap_or(&m.correction),
+                MotionLabels::Steered => &m.correction,
+            }
+        })
+        .collect()
 }
 
 /// The usable corrected steps of `paths` as examples, with what each
@@ -218,6 +277,7 @@ pub fn load_corrections(
     paths: &[PathBuf],
     policy: &Policy,
     queries: CorrectionQueries,
+    labels: MotionLabels,
 ) -> Result<(Examples, Vec<CorrectionData>)> {
     let mut out = Examples {
         all: vec![],
@@ -235,8 +295,9 @@ pub fn load_corrections(
         let (usable, other): (Vec<_>, Vec<_>) = kept
             .into_iter()
             .partition(|r| r.meta.kind == queries.kind());
+        let targets = motion_targets(&usable, labels);
         let mut episodes: HashMap<(&str, &str), usize> = HashMap::new();
-        for record in &usable {
+        for (record, label) in usable.iter().zip(targets) {
             check_origin(path, record, policy)?;
             let key = (
                 record.meta.session_id.as_str(),
@@ -253,7 +314,7 @@ pub fn load_corrections(
             });
             out.episodes[episode].steps.push(out.all.len());
             out.all
-                .push(example(path, record, policy, queries, episode)?);
+                .push(example(path, record, label, policy, queries, episode)?);
         }
         summary.push(CorrectionData {
             path: path.display().to_string(),
@@ -276,4 +337,57 @@ pub fn load_corrections(
         ));
     }
     Ok((out, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::corrections::CorrectionMeta;
+
+    fn corrected(episode: &str, step: u64, correction: &str) -> CorrectionRecord {
+        CorrectionRecord {
+            meta: CorrectionMeta {
+                session_id: "s".into(),
+                episode_id: episode.into(),
+                step_index: step,
+                task: "pick the red cube".into(),
+                correction: correction.into(),
+                predicted_motion: String::new(),
+                timestamp_unix_us: 0,
+                frame_format: "png".into(),
+                frame_width: 0,
+                frame_height: 0,
+                state: vec![],
+                kind: CorrectionKind::Language,
+                action: vec![],
+                checkpoint: "c".into(),
+                action_names: vec![],
+            },
+            frame: vec![],
+        }
+    }
+
+    #[test]
+    fn a_frame_is_labeled_with_the_next_steps_correction_when_there_is_one() {
+        let records = [
+            corrected("a", 3, "move arm left"),
+            corrected("a", 4, "move arm down"),
+            corrected("a", 5, "close gripper"),
+            corrected("a", 9, "move arm up"), // the correction run ended at step 5
+            corrected("b", 6, "move arm right"), // another episode's step 6
+        ];
+        let refs: Vec<&CorrectionRecord> = records.iter().collect();
+        assert_eq!(
+            motion_targets(&refs, MotionLabels::NextStep),
+            [
+                "move arm down",
+                "close gripper",
+                "close gripper",
+                "move arm up",
+                "move arm right"
+            ]
+        );
+        let own: Vec<&str> = records.iter().map(|r| r.meta.correction.as_str()).collect();
+        assert_eq!(motion_targets(&refs, MotionLabels::Steered), own);
+    }
 }

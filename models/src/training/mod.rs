@@ -39,7 +39,7 @@ use crate::nn::Kernels;
 use crate::policy::Policy;
 use crate::vocab::PolicyTokenizer;
 use crate::ActionSpace;
-use corrections::{load_corrections, CorrectionQueries};
+use corrections::{load_corrections, CorrectionQueries, MotionLabels};
 use examples::{Augmentation, Examples};
 use optim::{clip_scale, learning_rate, AdamW, AdamWConfig};
 
@@ -87,16 +87,19 @@ pub struct TrainOptions {
     /// Which queries learn from them (None: the motion query for RT-H, the
     /// action query for flat).
     pub correction_queries: Option<CorrectionQueries>,
-    /// Share of each batch's training queries drawn from the corrections.
-    pub correction_share: f64,
+    /// How many times as often a corrected step is drawn as a demonstration step.
+    pub correction_weight: f64,
+    /// Which correction labels a corrected frame for the motion query.
+    pub correction_labels: MotionLabels,
     /// The command line, recorded in the checkpoint's config.
     pub command: String,
 }
 
-/// The paper's mixture (appendix on interventions): corrections are 4 % of
-/// training queries beside 46 % demonstrations and 50 % pre-training data;
-/// without pre-training data here, that is 8 % of the robot queries.
-pub const DEFAULT_CORRECTION_SHARE: f64 = 0.08;
+/// The paper's aim (appendix on interventions): "each correction sample ...
+/// seen 50x as often as a corresponding demonstration dataset example". Its
+/// mixture (4 % corrections) follows from that and its 300:1 data ratio; the
+/// share here follows from the same weight and this run's sizes.
+pub const DEFAULT_CORRECTION_WEIGHT: f64 = 50.0;
 
 /// The corrected steps a run co-trains on.
 struct CorrectionMix {
@@ -406,10 +409,11 @@ impl Trainer {
         };
         let from = match corrections {
             Some(c) => format!(
-                "{from}, with {} corrected steps of {} successful episodes ({} queries, {:.0} % of each batch)",
+                "{from}, with {} corrected steps of {} successful episodes ({} queries, drawn {}x as often as a demonstration step: {:.0} % of each batch's queries)",
                 c.examples.all.len(),
                 c.examples.episodes.len(),
                 c.used.queries,
+                c.used.weight,
                 100.0 * c.used.share
             ),
             None => from,
@@ -552,9 +556,13 @@ fn spread(idx: &[usize], n: usize) -> Vec<usize> {
     (0..n).map(|k| idx[k * idx.len() / n]).collect()
 }
 
-/// The corrected steps to co-train on, and how many per batch make them
-/// `correction_share` of the batch's training queries.
-fn correction_mix(opts: &TrainOptions, policy: &Policy) -> Result<Option<CorrectionMix>> {
+/// The corrected steps to co-train on, and how many per batch draw each of
+/// them `correction_weight` times as often as each of the `demo_steps`.
+fn correction_mix(
+    opts: &TrainOptions,
+    policy: &Policy,
+    demo_steps: usize,
+) -> Result<Option<CorrectionMix>> {
     if opts.corrections.is_empty() {
         return Ok(None);
     }
@@ -568,24 +576,28 @@ fn correction_mix(opts: &TrainOptions, policy: &Policy) -> Result<Option<Correct
             "--correction-queries: a flat run has no motion query; use action".into(),
         ));
     }
-    let share = opts.correction_share;
-    if !(share > 0.0 && share < 1.0) {
+    let weight = opts.correction_weight;
+    if !(weight.is_finite() && weight > 0.0) {
         return Err(ModelError::InvalidConfig(format!(
-            "--correction-share {share}: must be above 0 and below 1"
+            "--correction-weight {weight}: must be a number above 0"
         )));
     }
-    let (examples, recordings) = load_corrections(&opts.corrections, policy, queries)?;
-    let demo_queries = if opts.flat { 1.0 } else { 2.0 } * opts.batch_frames as f64;
+    let (examples, recordings) =
+        load_corrections(&opts.corrections, policy, queries, opts.correction_labels)?;
+    let batch = opts.batch_frames as f64;
+    let steps_per_batch = weight * batch * examples.all.len() as f64 / demo_steps.max(1) as f64;
+    let demo_queries = if opts.flat { 1.0 } else { 2.0 } * batch;
+    let correction_queries = steps_per_batch * queries.per_step() as f64;
+    let name = |v: serde_json::Value| v.as_str().map(String::from).unwrap_or_default();
     Ok(Some(CorrectionMix {
         examples,
         queries,
-        steps_per_batch: share / (1.0 - share) * demo_queries / queries.per_step() as f64,
+        steps_per_batch,
         used: CorrectionsUsed {
-            queries: serde_json::to_value(queries)
-                .ok()
-                .and_then(|v| v.as_str().map(String::from))
-                .unwrap_or_default(),
-            share,
+            queries: name(serde_json::json!(queries)),
+            labels: name(serde_json::json!(opts.correction_labels)),
+            weight,
+            share: correction_queries / (correction_queries + demo_queries),
             recordings,
         },
     }))
@@ -716,7 +728,7 @@ pub fn train(
         trainer.set_fixed(STATE_MEAN, &Tensor::new(mean, &Device::Cpu)?)?;
         trainer.set_fixed(STATE_STD, &Tensor::new(std, &Device::Cpu)?)?;
     }
-    let corrections = correction_mix(&opts, &trainer.policy)?;
+    let corrections = correction_mix(&opts, &trainer.policy, train_idx.len())?;
     if let Some(c) = &corrections {
         progress(Progress::Corrections {
             steps: c.examples.all.len(),

@@ -12,7 +12,7 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow, OfflineReport};
 use rth_models::threads::model_thread_pool;
-use rth_models::training::corrections::CorrectionQueries;
+use rth_models::training::corrections::{CorrectionQueries, MotionLabels};
 use rth_models::training::examples::{Augmentation, Examples};
 use rth_models::training::{curve::write_curve, read_log, train as run_training};
 use rth_models::training::{Progress, TrainOptions, LOG_FILE};
@@ -79,7 +79,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .as_deref()
             .map(CorrectionQueries::parse)
             .transpose()?,
-        correction_share: args.correction_share,
+        correction_weight: args.correction_weight,
+        correction_labels: MotionLabels::parse(&args.correction_labels)?,
         command: std::env::args()
             .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
             .collect::<Vec<_>>()
