@@ -4,7 +4,12 @@ learn from.
 
 Both follow one rule ([`InterventionRule`]): after each step, compare the
 policy's motion with the motion the task's scripted expert would take from the
-current scene (`expert_action_now`, labeled by the server's Rust labeler).
+same scene (`expert_action_now`, labeled by the server's Rust labeler). With
+asynchronous querying the motion a step predicts is the next step's, so the
+language operator judges it on the scene after the step's action, the one the
+next step sees (`judges_next_scene`), and its correction steers that step: it
+never corrects with the motion of a scene the robot has already left. The
+teleoperator judges the policy's action on the scene it was answered for.
 When they disagree for `patience` steps in a row, take over; while the
 disagreement lasts, keep control, re-asking (sending again) when the expert's
 motion changes or before `expire_steps` steps pass; when they agree again,
@@ -80,10 +85,13 @@ class InterventionRule:
 class _Operator:
     """What both operators share: the rule, its counters, and the expert's motion."""
 
+    # Whether `review` judges the scene after the step's action (else the
+    # scene the step was answered for).
+    judges_next_scene = False
+
     def __init__(self, client: RthClient, patience: int, expire_steps: int):
         self.client = client
         self.rule = InterventionRule(patience, expire_steps)
-        self.corrected_steps = 0  # steps the operator steered
 
     @property
     def interventions(self) -> int:
@@ -106,6 +114,8 @@ class _Operator:
 
 class ScriptedOperator(_Operator):
     """Corrects a session in language through the correction API."""
+
+    judges_next_scene = True
 
     def __init__(self, client: RthClient, session_id: str, patience: int = 2, expire_steps: int = 3, timeout: float = 10.0):
         super().__init__(client, patience, expire_steps)
@@ -132,10 +142,10 @@ class ScriptedOperator(_Operator):
                 return event
 
     def review(self, env: TabletopEnv, result) -> str | None:
-        """Judges an answered step against the expert on the current scene;
-        returns the correction sent, if any."""
+        """Judges the motion an answered step predicted against the expert on
+        the scene after its action (the next step's); returns the correction
+        sent, if any."""
         step = self._event_for(result.step_index)
-        self.corrected_steps += int(step.correction_active)
         decision = self.rule.decide(step.predicted_motion, self.expert_motion(env))
         if decision is None:
             return None
@@ -157,9 +167,8 @@ class TeleopOperator(_Operator):
     """Takes over by driving the robot with the expert's actions."""
 
     def review(self, env: TabletopEnv, result) -> str | None:
-        """Judges an answered step (the policy's action, labeled) against the
-        expert on the current scene; returns the motion it takes over with, if it does."""
-        self.corrected_steps += int(self.rule.active)
+        """Judges an answered step's action, labeled, against the expert on the
+        scene it was answered for; returns the motion it takes over with, if it does."""
         policy_motion = self.client.label([result.action])[0]
         decision = self.rule.decide(policy_motion, self.expert_motion(env))
         return decision.motion if decision is not None and decision.kind == "take" else None

@@ -91,6 +91,7 @@ def run_episode(
     frame = env.reset(task, seed)
     report = EpisodeReport(task, seed, False, 0, False, 0.0)
     overlap = overlap and operator is None
+    steered = 0
     start = time.perf_counter()
     with StreamingSession(client, session_id, task, episode_id=episode_id, mode=mode) as session:
         operator_action = operator.action_for(env) if operator else None
@@ -105,7 +106,8 @@ def run_episode(
             if on_step is not None:
                 on_step(frame, result)
             action = result.action if operator_action is None else operator_action
-            if operator is not None:
+            steered += int(result.correction_active or operator_action is not None)
+            if operator is not None and not operator.judges_next_scene:
                 operator.review(env, result)
             more = report.steps < max_steps
             if overlap and more:
@@ -119,6 +121,8 @@ def run_episode(
                 break
             if deadline is not None and time.perf_counter() >= deadline:
                 break
+            if operator is not None and operator.judges_next_scene:
+                operator.review(env, result)
             if not more:
                 break
             if not overlap:
@@ -128,7 +132,7 @@ def run_episode(
     report.success = bool(env.success())
     if operator is not None:
         client.end_episode(session_id, report.success, episode_id)
-        report.interventions, report.corrections, report.corrected_steps = operator.interventions, operator.corrections, operator.corrected_steps
+        report.interventions, report.corrections, report.corrected_steps = operator.interventions, operator.corrections, steered
     return report
 
 
