@@ -40,7 +40,7 @@ pub enum CorrectionKind {
 }
 
 /// What is known about a corrected step besides its frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CorrectionMeta {
     pub session_id: String,
     pub episode_id: String,
@@ -346,15 +346,11 @@ mod tests {
                 task: "pick the red cube".into(),
                 correction: "move arm left".into(),
                 predicted_motion: "move arm forward".into(),
-                timestamp_unix_us: 1,
                 frame_format: "png".into(),
-                frame_width: 0,
-                frame_height: 0,
-                state: vec![],
-                kind: CorrectionKind::Language,
                 action: vec![0.1; 8],
                 checkpoint: "rth-test".into(),
                 action_names: vec!["x".into()],
+                ..Default::default()
             },
             frame: vec![i as u8; 100],
         }

@@ -523,8 +523,7 @@ mod runs {
 
         use super::*;
         use rth_models::corrections::{
-            encode_recording, CorrectionKind, CorrectionMeta, CorrectionRecord, EpisodeOutcome,
-            Record,
+            encode_recording, CorrectionMeta, CorrectionRecord, EpisodeOutcome, Record,
         };
         use rth_models::training::corrections::CorrectionQueries;
         use rth_models::ActionSpace;
@@ -546,16 +545,11 @@ mod runs {
                     step_index: index,
                     task: "pick the red cube".into(),
                     correction: correction.into(),
-                    predicted_motion: "move arm forward".into(),
-                    timestamp_unix_us: 1,
                     frame_format: "png".into(),
-                    frame_width: 0,
-                    frame_height: 0,
-                    state: vec![],
-                    kind: CorrectionKind::Language,
                     action: vec![0.0; names.len()],
                     checkpoint: "test-run".into(),
                     action_names: names.iter().map(|n| n.to_string()).collect(),
+                    ..Default::default()
                 },
                 frame: frame(),
             })

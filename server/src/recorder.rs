@@ -160,9 +160,7 @@ impl CorrectionRecorder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rth_models::corrections::{
-        read_corrections, CorrectionKind, CorrectionMeta, CorrectionRecord,
-    };
+    use rth_models::corrections::{read_corrections, CorrectionMeta, CorrectionRecord};
 
     fn record(step: u64) -> Record {
         Record::Step(CorrectionRecord {
@@ -173,15 +171,8 @@ mod tests {
                 task: "t".into(),
                 correction: "move arm left".into(),
                 predicted_motion: "stop".into(),
-                timestamp_unix_us: 0,
                 frame_format: "png".into(),
-                frame_width: 0,
-                frame_height: 0,
-                state: vec![],
-                kind: CorrectionKind::Language,
-                action: vec![],
-                checkpoint: String::new(),
-                action_names: vec![],
+                ..Default::default()
             },
             frame: vec![1, 2, 3],
         })
