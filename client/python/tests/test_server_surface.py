@@ -15,7 +15,8 @@ from rth_client.binaries import repo_root
 from rth_client.testing import running_server
 
 ZERO_COUNTERS = [
-    "rth_corrections_total",
+    'rth_corrections_total{kind="language"}',
+    'rth_corrections_total{kind="teleop"}',
     "rth_decoded_tokens_total",
     "rth_dropped_expired_total",
     "rth_rejected_overload_total",
