@@ -423,33 +423,15 @@ async fn step_in_session(
         .collect();
     let correction_active = correction.is_some() && step.mode != Mode::Flat;
 
-    if let Some(operator_action) = &step.operator_action {
-        let label = |a: &[f32]| {
-            app.policy
-                .labeler
-                .label(a)
-                .map(|m| m.to_string())
-                .map_err(|e| ServeError::Internal(e.to_string()))
-        };
-        let policy_motion = if predicted.is_empty() {
-            label(&action.iter().map(|v| v.value).collect::<Vec<_>>())?
-        } else {
-            predicted.clone()
-        };
-        let steered = StepSteering {
-            kind: CorrectionKind::Teleop,
-            motion: label(operator_action)?,
-            predicted: policy_motion,
-            action: operator_action.clone(),
-        };
-        record_steered_step(app, &step, step_index, steered).await?;
-    } else if correction_active {
-        let steered = StepSteering {
-            kind: CorrectionKind::Language,
-            motion: motion_used.clone(),
-            predicted: predicted.clone(),
-            action: action.iter().map(|v| v.value).collect(),
-        };
+    let executed: Vec<f32> = action.iter().map(|v| v.value).collect();
+    if let Some(steered) = steering(
+        app,
+        &step,
+        correction_active,
+        &motion_used,
+        &predicted,
+        executed,
+    )? {
         record_steered_step(app, &step, step_index, steered).await?;
     }
     let next_index = step_index + 1;
@@ -540,6 +522,46 @@ struct StepSteering {
     predicted: String,
     /// The action the robot executed.
     action: Vec<f32>,
+}
+
+/// How the step was steered, if it was: by a teleoperator's action (which
+/// wins), or by a language correction that the action query ran on.
+fn steering(
+    app: &AppState,
+    step: &ValidStep,
+    correction_active: bool,
+    motion_used: &str,
+    predicted: &str,
+    policy_action: Vec<f32>,
+) -> Result<Option<StepSteering>, ServeError> {
+    let label = |a: &[f32]| {
+        app.policy
+            .labeler
+            .label(a)
+            .map(|m| m.to_string())
+            .map_err(|e| ServeError::Internal(e.to_string()))
+    };
+    Ok(match &step.operator_action {
+        Some(operator_action) => Some(StepSteering {
+            kind: CorrectionKind::Teleop,
+            motion: label(operator_action)?,
+            // An async step answered before its motion was decoded, or a flat
+            // one, says what the policy would have done by its action's label.
+            predicted: if predicted.is_empty() {
+                label(&policy_action)?
+            } else {
+                predicted.to_string()
+            },
+            action: operator_action.clone(),
+        }),
+        None if correction_active => Some(StepSteering {
+            kind: CorrectionKind::Language,
+            motion: motion_used.to_string(),
+            predicted: predicted.to_string(),
+            action: policy_action,
+        }),
+        None => None,
+    })
 }
 
 /// Appends the steered step with its frame and waits for the fsync.
