@@ -137,6 +137,17 @@ mod runs {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dataset-tiny")
     }
 
+    /// One sync step of `policy` on a PNG frame, for "pick the red cube".
+    fn sync_step(policy: &rth_models::Policy, png: &[u8]) -> rth_models::policy::StepOutput {
+        let images = policy.encode_frames(&[Frame::Encoded(png)], &[]).unwrap();
+        let input = StepInput {
+            image: &images[0],
+            task: "pick the red cube",
+            previous_motion: None,
+        };
+        policy.step(&[input], StepMode::Sync).unwrap().remove(0)
+    }
+
     fn options(out: &Path, steps: u64, flat: bool) -> TrainOptions {
         TrainOptions {
             datasets: vec![fixture()],
@@ -292,18 +303,7 @@ mod runs {
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tabletop.png"),
         )
         .unwrap();
-        let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
-        let step = policy
-            .step(
-                &[StepInput {
-                    image: &images[0],
-                    task: "pick the red cube",
-                    previous_motion: None,
-                }],
-                StepMode::Sync,
-            )
-            .unwrap();
-        assert_eq!(step[0].action.len(), 8);
+        assert_eq!(sync_step(&policy, &png).action.len(), 8);
     }
 
     #[test]
@@ -569,19 +569,7 @@ mod runs {
         /// The motion `policy` predicts for the fixture frame.
         fn predicted_motion(dir: &Path) -> String {
             let policy = load_policy_dir(dir, &Device::Cpu).unwrap();
-            let png = frame();
-            let images = policy.encode_frames(&[Frame::Encoded(&png)], &[]).unwrap();
-            let out = policy
-                .step(
-                    &[StepInput {
-                        image: &images[0],
-                        task: "pick the red cube",
-                        previous_motion: None,
-                    }],
-                    StepMode::Sync,
-                )
-                .unwrap();
-            out[0].predicted_motion.clone().unwrap()
+            sync_step(&policy, &frame()).predicted_motion.unwrap()
         }
 
         fn parent() -> (tempfile::TempDir, PathBuf) {

@@ -178,10 +178,8 @@ async fn out_of_file_descriptors_it_backs_off_and_recovers() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
-    // A long batching wait keeps the step in flight when the signal comes.
-    let mut server = ServerProcess::start(1024, &["--max-wait-ms", "1500"]).await;
+/// A client of `server` whose session "robot" has a correction set.
+async fn corrected_client(server: &ServerProcess) -> PolicyClient<tonic::transport::Channel> {
     let mut client = PolicyClient::connect(format!("http://{}", server.grpc))
         .await
         .unwrap();
@@ -193,6 +191,14 @@ async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
         })
         .await
         .unwrap();
+    client
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
+    // A long batching wait keeps the step in flight when the signal comes.
+    let mut server = ServerProcess::start(1024, &["--max-wait-ms", "1500"]).await;
+    let mut client = corrected_client(&server).await;
     let in_flight = tokio::spawn(async move { client.step(step("robot")).await });
     tokio::time::sleep(Duration::from_millis(300)).await;
     let killed = Command::new("kill")
@@ -224,17 +230,7 @@ async fn sigterm_finishes_the_step_in_flight_keeps_the_recording_and_exits_0() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_acknowledged_episode_outcome_survives_kill_9() {
     let mut server = ServerProcess::start(1024, &[]).await;
-    let mut client = PolicyClient::connect(format!("http://{}", server.grpc))
-        .await
-        .unwrap();
-    client
-        .set_correction(pb::SetCorrectionRequest {
-            session_id: "robot".into(),
-            motion: "move arm up".into(),
-            ..Default::default()
-        })
-        .await
-        .unwrap();
+    let mut client = corrected_client(&server).await;
     client.step(step("robot")).await.unwrap();
     client
         .end_episode(pb::EndEpisodeRequest {
