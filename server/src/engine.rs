@@ -34,7 +34,7 @@ use rth_models::threads::model_thread_pool;
 use rth_models::{Policy, PrefillItem};
 use tokio::sync::oneshot;
 
-use crate::admission::Admission;
+use crate::admission::{Admission, Admitted};
 use crate::batching::{self, ArrivalGaps};
 use crate::error::ServeError;
 use crate::metrics as m;
@@ -234,20 +234,24 @@ impl Engine {
     }
 
     /// Queues `job` unless the work ahead would keep it past its deadline or
-    /// the queue-wait limit, or the queue is full.
-    fn submit(&self, job: Job) -> Result<(), ServeError> {
+    /// the queue-wait limit, or make a job in flight late, or the queue is
+    /// full. A frame job counts as in flight until the returned guard drops.
+    fn submit(&self, job: Job) -> Result<Option<Admitted>, ServeError> {
         let rows = job.rows();
-        if let Job::Frame { job, .. } = &job {
-            self.admission
-                .try_admit(rows, job.deadline, job.waited, Instant::now())
-                .map_err(overloaded)?;
-        }
+        let admitted = match &job {
+            Job::Frame { job, .. } => Some(
+                self.admission
+                    .try_admit(rows, job.deadline, job.waited, Instant::now())
+                    .map_err(overloaded)?,
+            ),
+            Job::Beam(_) => None,
+        };
         self.arrivals.record(Instant::now());
         self.depth.fetch_add(1, Ordering::SeqCst);
         match self.tx.try_send(job) {
             Ok(()) => {
                 metrics::gauge!(m::QUEUE_DEPTH).set(self.depth.load(Ordering::SeqCst) as f64);
-                Ok(())
+                Ok(admitted)
             }
             Err(e) => {
                 self.depth.fetch_sub(1, Ordering::SeqCst);
@@ -284,7 +288,7 @@ impl Engine {
     /// too long or the queue is full.
     pub async fn run(&self, job: FrameJob) -> Result<FrameResult, ServeError> {
         let (reply, rx) = oneshot::channel();
-        self.submit(Job::Frame {
+        let _in_flight = self.submit(Job::Frame {
             job,
             enqueued: Instant::now(),
             reply,
@@ -372,7 +376,7 @@ impl Worker {
     fn received(&self, job: &Job) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
-        self.admission.dequeued(job.rows());
+        self.admission.taken(job.rows());
     }
 
     fn live_rows(&self) -> usize {
