@@ -97,8 +97,9 @@ fn retry_hint(status: &tonic::Status) -> Option<u64> {
 }
 
 enum Outcome {
-    /// Client latency, and the server's total, queue-wait and model time, in ms.
-    Admitted(f64, f64, f64, f64),
+    /// When it was sent (ms into the overload), its client latency, and the
+    /// server's total, queue-wait and model time, in ms.
+    Admitted(f64, f64, f64, f64, f64),
     Refused(Option<u64>),
     Failed(tonic::Code),
 }
@@ -154,6 +155,7 @@ async fn main() {
                 Ok(r) => {
                     let timings = r.into_inner().timings.unwrap_or_default();
                     Outcome::Admitted(
+                        t.duration_since(start).as_secs_f64() * 1e3,
                         t.elapsed().as_secs_f64() * 1e3,
                         timings.total_ms,
                         timings.queue_wait_ms,
@@ -186,10 +188,12 @@ async fn main() {
     }
     let (mut admitted, mut retry_hints, mut refused, mut failed) = (Vec::new(), Vec::new(), 0, 0);
     let (mut server_total, mut queue_wait, mut model_time) = (Vec::new(), Vec::new(), Vec::new());
+    let mut slowest = Vec::new();
     let sent = tasks.len();
     for t in tasks {
         match t.await.unwrap() {
-            Outcome::Admitted(ms, total, wait, model_ms) => {
+            Outcome::Admitted(sent_at, ms, total, wait, model_ms) => {
+                slowest.push((ms, sent_at));
                 admitted.push(ms);
                 server_total.push(total);
                 queue_wait.push(wait);
@@ -240,6 +244,13 @@ async fn main() {
         percentile(&mut model_time.clone(), 0.5),
         percentile(&mut model_time, 0.99),
     );
+    slowest.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let slowest: Vec<String> = slowest
+        .iter()
+        .take(5)
+        .map(|(ms, at)| format!("{ms:.0} ms sent at +{at:.0} ms"))
+        .collect();
+    println!("slowest admitted steps: {}", slowest.join(", "));
     println!(
         "admitted p99 under overload: {:.1}× the p99 at capacity (target ≤ 3×); recovery: {} after the load stopped (target ≤ 200 ms; {probes} probe steps)",
         adm_p99 / cap_p99,

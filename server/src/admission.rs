@@ -58,9 +58,11 @@ impl Drop for Admitted {
     }
 }
 
-/// How fast old cost measurements fade: by 1/e over this long, which spans
-/// several rounds of a loaded engine.
-const COST_MEMORY: Duration = Duration::from_secs(1);
+/// How fast old cost measurements fade: by 1/e over this long, about one
+/// wave of a loaded engine (a burst of new frames encoded, then decoded), so
+/// the estimate follows this shared machine's swings in speed within a wave
+/// or two (300 ms gave a tighter overload p99 than 1 s in the overload bench).
+const COST_MEMORY: Duration = Duration::from_millis(300);
 /// The shortest retry hint given.
 const MIN_RETRY: Duration = Duration::from_millis(10);
 
