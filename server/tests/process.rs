@@ -3,111 +3,21 @@
 //! finishes the step in flight, keeps the recording, and exits 0; on SIGKILL
 //! every acknowledged record is already on disk.
 
+#[path = "common/process.rs"]
+mod server_process;
+
 use std::io::Cursor;
-use std::net::{SocketAddr, TcpListener};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
+
+use server_process::{get, ServerProcess};
 
 use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 
-/// Two free loopback ports (bound, then released for the server to take).
 /// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
 /// which the embedded checkpoint reads beside each frame.
 const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
-
-fn free_addrs() -> (SocketAddr, SocketAddr) {
-    let a = TcpListener::bind("127.0.0.1:0").unwrap();
-    let b = TcpListener::bind("127.0.0.1:0").unwrap();
-    (a.local_addr().unwrap(), b.local_addr().unwrap())
-}
-
-struct ServerProcess {
-    child: Child,
-    grpc: SocketAddr,
-    http: SocketAddr,
-    _dir: tempfile::TempDir,
-    corrections: std::path::PathBuf,
-}
-
-impl ServerProcess {
-    /// Starts the binary under `ulimit -n <nofile>` and waits for `/readyz`.
-    async fn start(nofile: u32, extra: &[&str]) -> Self {
-        let dir = tempfile::tempdir().unwrap();
-        let corrections = dir.path().join("corrections.rthc");
-        let (grpc, http) = free_addrs();
-        let child = Command::new("sh")
-            .arg("-c")
-            .arg(format!("ulimit -n {nofile} && exec \"$0\" \"$@\""))
-            .arg(env!("CARGO_BIN_EXE_rth-server"))
-            .args(["--grpc-addr", &grpc.to_string()])
-            .args(["--http-addr", &http.to_string()])
-            .arg("--corrections")
-            .arg(&corrections)
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .spawn()
-            .unwrap();
-        let server = Self {
-            child,
-            grpc,
-            http,
-            _dir: dir,
-            corrections,
-        };
-        let until = Instant::now() + Duration::from_secs(90);
-        while get(&server.url("/readyz")).await != Some(200) {
-            assert!(Instant::now() < until, "the server did not become ready");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        server
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{}", self.http, path)
-    }
-
-    /// CPU seconds (user + system) the process has used.
-    fn cpu_seconds(&self) -> f64 {
-        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
-        // Fields after the parenthesized command name; utime and stime are the 14th and 15th.
-        let fields: Vec<&str> = stat
-            .rsplit_once(')')
-            .unwrap()
-            .1
-            .split_whitespace()
-            .collect();
-        let ticks: f64 = fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap();
-        let hz = Command::new("getconf").arg("CLK_TCK").output().unwrap();
-        ticks
-            / String::from_utf8_lossy(&hz.stdout)
-                .trim()
-                .parse::<f64>()
-                .unwrap()
-    }
-}
-
-impl Drop for ServerProcess {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-async fn get(url: &str) -> Option<u16> {
-    let client = reqwest::Client::builder()
-        .pool_max_idle_per_host(0)
-        .timeout(Duration::from_secs(5))
-        .build()
-        .unwrap();
-    client
-        .get(url)
-        .send()
-        .await
-        .ok()
-        .map(|r| r.status().as_u16())
-}
 
 fn png() -> Vec<u8> {
     let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([x as u8, y as u8, 9]));
@@ -240,8 +150,7 @@ async fn an_acknowledged_episode_outcome_survives_kill_9() {
         })
         .await
         .unwrap();
-    server.child.kill().unwrap(); // SIGKILL: no shutdown path runs
-    server.child.wait().unwrap();
+    server.kill_9();
     let log = rth_models::corrections::read_corrections(&server.corrections).unwrap();
     let (kept, unsuccessful) = log.successful_steps();
     assert_eq!((kept.len(), unsuccessful), (1, 0));
