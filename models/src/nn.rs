@@ -148,6 +148,11 @@ pub fn single_query_attention(
     mask: Option<&Tensor>,
     kernels: Kernels,
 ) -> Result<Tensor> {
+    if kernels == Kernels::Fused {
+        if let Some(out) = fused_single_query_attention(q, k, v, mask)? {
+            return Ok(out);
+        }
+    }
     let scale = 1.0 / (q.dim(D::Minus1)? as f64).sqrt();
     // [B, H, T]
     let mut scores = (k.broadcast_mul(&(q * scale)?)?.sum(D::Minus1)?).unsqueeze(2)?;
@@ -156,6 +161,102 @@ pub fn single_query_attention(
     }
     let weights = softmax_last_dim(&scores, kernels)?; // [B, H, 1, T]
     weights.transpose(2, 3)?.broadcast_mul(v)?.sum_keepdim(2)
+}
+
+/// The f32 values of a contiguous tensor's CPU storage; `None` on another
+/// device or dtype.
+fn cpu_f32<'a>(
+    storage: &'a candle_core::Storage,
+    layout: &candle_core::Layout,
+) -> Option<&'a [f32]> {
+    let candle_core::Storage::Cpu(cpu) = storage else {
+        return None;
+    };
+    let start = layout.start_offset();
+    cpu.as_slice::<f32>()
+        .ok()
+        .map(|values| &values[start..start + layout.shape().elem_count()])
+}
+
+/// A dot product in eight independent partial sums, which the compiler keeps
+/// in vector registers (one running sum would be a chain of dependent adds).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a8
+        .remainder()
+        .iter()
+        .zip(b8.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in a8.zip(b8) {
+        for i in 0..8 {
+            lanes[i] += x[i] * y[i];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// [`single_query_attention`] in one pass over each (row, head)'s keys and
+/// values: a dot product per key, a softmax, a weighted sum, with no
+/// intermediate `[B, H, T, Dh]` products, broadcasts or per-head gemm calls.
+/// It made a decode step 11–19 % faster at batch 1–64 (`models/README.md`);
+/// for cross-attention (about 90 keys a row) it was no faster than the
+/// batched matmul, which stays there. Each (row, head) is computed alone, so a
+/// row's result does not depend on the batch it is in. CPU and f32 only,
+/// `mask` `[B, 1, 1, T]` or none; `None` for anything else.
+fn fused_single_query_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    let (b, h, one, dh) = q.dims4()?;
+    let t = k.dim(2)?;
+    if one != 1 || k.dims4()? != (b, h, t, dh) || v.dims4()? != (b, h, t, dh) || t == 0 {
+        return Ok(None);
+    }
+    let mask = match mask {
+        None => None,
+        Some(m) if m.dims() == [b, 1, 1, t] => Some(m.flatten_all()?.to_vec1::<f32>()?),
+        Some(_) => return Ok(None),
+    };
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let (qs, ql) = q.storage_and_layout();
+    let (ks, kl) = k.storage_and_layout();
+    let (vs, vl) = v.storage_and_layout();
+    let (Some(q), Some(keys), Some(values)) =
+        (cpu_f32(&qs, ql), cpu_f32(&ks, kl), cpu_f32(&vs, vl))
+    else {
+        return Ok(None);
+    };
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut out = vec![0f32; b * h * dh];
+    let mut scores = vec![0f32; t];
+    for row in 0..b {
+        let row_mask = mask.as_ref().map(|m| &m[row * t..(row + 1) * t]);
+        for head in 0..h {
+            let i = row * h + head;
+            let query = &q[i * dh..(i + 1) * dh];
+            let keys = &keys[i * t * dh..(i + 1) * t * dh];
+            for (j, key) in keys.chunks_exact(dh).enumerate() {
+                scores[j] = dot(query, key) * scale + row_mask.map_or(0.0, |m| m[j]);
+            }
+            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut total = 0f32;
+            for s in scores.iter_mut() {
+                *s = (*s - max).exp();
+                total += *s;
+            }
+            let acc = &mut out[i * dh..(i + 1) * dh];
+            let values = &values[i * t * dh..(i + 1) * t * dh];
+            for (w, value) in scores.iter().zip(values.chunks_exact(dh)) {
+                let w = w / total;
+                acc.iter_mut().zip(value).for_each(|(a, x)| *a += w * x);
+            }
+        }
+    }
+    Ok(Some(Tensor::from_vec(out, (b, h, 1, dh), k.device())?))
 }
 
 /// An additive mask row from a validity list: 0 where valid, -inf elsewhere.
@@ -303,5 +404,37 @@ mod tests {
         let out: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(out[2], 0.0);
         assert!((out[0] + out[1] - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn fused_single_query_attention_matches_the_broadcast_one_and_ignores_the_batch() {
+        let dev = Device::Cpu;
+        // A head width that is not a multiple of 8 takes the dot product's tail too.
+        let (b, h, t, dh) = (3, 2, 7, 12);
+        let q = Tensor::randn(0f32, 1.0, (b, h, 1, dh), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (b, h, t, dh), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (b, h, t, dh), &dev).unwrap();
+        // Row 1 sees only its last four keys.
+        let valid: Vec<bool> = (0..b * t).map(|i| i / t != 1 || i % t >= 3).collect();
+        let mask = Tensor::from_vec(additive_mask(&valid), (b, 1, 1, t), &dev).unwrap();
+        let fused = single_query_attention(&q, &k, &v, Some(&mask), Kernels::Fused).unwrap();
+        let broadcast =
+            single_query_attention(&q, &k, &v, Some(&mask), Kernels::Differentiable).unwrap();
+        assert_eq!(fused.dims(), &[b, h, 1, dh]);
+        assert!(max_abs_diff(&fused, &broadcast) < 1e-5);
+        let row = |x: &Tensor| x.narrow(0, 1, 1).unwrap();
+        let alone = single_query_attention(
+            &row(&q),
+            &row(&k),
+            &row(&v),
+            Some(&row(&mask)),
+            Kernels::Fused,
+        )
+        .unwrap();
+        assert_eq!(
+            alone.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            row(&fused).flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            "a row alone gives the same bits as in the batch"
+        );
     }
 }
