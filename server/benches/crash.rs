@@ -8,6 +8,7 @@
 //! torn tail). Prints one row per trial and the totals; panics if an
 //! acknowledged record is missing.
 
+mod common;
 #[path = "../tests/common/process.rs"]
 mod server_process;
 
@@ -19,10 +20,6 @@ use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use server_process::ServerProcess;
 
-/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
-/// which the embedded checkpoint reads beside each frame.
-const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
-const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
 const ROBOTS: usize = 4;
 const STEPS_PER_EPISODE: u64 = 6;
 
@@ -30,20 +27,6 @@ const STEPS_PER_EPISODE: u64 = 6;
 /// stands for the episode's outcome.
 type RecordKey = (String, String, u64);
 const OUTCOME: u64 = u64::MAX;
-
-fn step(session: &str, episode: &str) -> pb::StepRequest {
-    pb::StepRequest {
-        session_id: session.into(),
-        episode_id: episode.into(),
-        task: "pick the red cube".into(),
-        frame: Some(pb::Frame {
-            image: Some(pb::frame::Image::Encoded(FRAME.to_vec())),
-        }),
-        mode: pb::QueryingMode::Async as i32,
-        state: HOME_STATE.to_vec(),
-        ..Default::default()
-    }
-}
 
 /// One robot: corrected episodes of a few steps, each ended with an outcome,
 /// until the server goes away; returns what the server acknowledged.
@@ -63,7 +46,14 @@ async fn robot(grpc: std::net::SocketAddr, session: String) -> Vec<RecordKey> {
             return acknowledged;
         }
         for _ in 0..STEPS_PER_EPISODE {
-            match client.step(step(&session, &episode)).await {
+            match client
+                .step(common::step_request(
+                    &session,
+                    &episode,
+                    pb::QueryingMode::Async,
+                ))
+                .await
+            {
                 Ok(r) => {
                     let r = r.into_inner();
                     if r.correction_active {

@@ -15,6 +15,8 @@
 //! model-only ratio.
 //! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`.
 
+mod common;
+
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
@@ -23,14 +25,10 @@ use rth_proto::v1 as pb;
 use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
 
-/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
-/// which the embedded checkpoint reads beside each frame.
-const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
 const CLOSED_LOOP: [usize; 4] = [1, 4, 16, 64];
 const PACED_ROBOTS: [usize; 2] = [8, 16];
 const PACED_PERIOD: Duration = Duration::from_millis(100);
 const ROUNDS: usize = 5;
-const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
 const MODES: [(&str, pb::QueryingMode); 3] = [
     ("flat", pb::QueryingMode::Flat),
     ("async", pb::QueryingMode::Async),
@@ -84,16 +82,7 @@ async fn drive(
                     tokio::time::sleep_until(next.into()).await;
                     next += period;
                 }
-                let req = pb::StepRequest {
-                    session_id: session_id.clone(),
-                    task: "pick the red cube".into(),
-                    frame: Some(pb::Frame {
-                        image: Some(pb::frame::Image::Encoded(FRAME.to_vec())),
-                    }),
-                    mode: mode as i32,
-                    state: HOME_STATE.to_vec(),
-                    ..Default::default()
-                };
+                let req = common::step_request(&session_id, "", mode);
                 let t = Instant::now();
                 let r = c.step(req).await.expect("step").into_inner();
                 let batches = r.timings.unwrap_or_default().batch_sizes;

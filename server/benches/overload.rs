@@ -9,6 +9,8 @@
 //! as at capacity again. Prints what was admitted and how fast, what was
 //! refused and with which retry hint, and how long recovery took.
 
+mod common;
+
 use std::time::{Duration, Instant};
 
 use rth_proto::v1 as pb;
@@ -16,24 +18,11 @@ use rth_proto::v1::policy_client::PolicyClient;
 use rth_server::config::ServerConfig;
 use tonic::transport::Channel;
 
-/// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
-/// which the embedded checkpoint reads beside each frame.
-const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
-const FRAME: &[u8] = include_bytes!("../../models/tests/fixtures/tabletop.png");
 const OVERLOAD_FACTOR: f64 = 4.0;
 const OVERLOAD_SECS: f64 = 5.0;
 
 fn request(session: usize) -> pb::StepRequest {
-    pb::StepRequest {
-        session_id: format!("robot-{session}"),
-        task: "pick the red cube".into(),
-        frame: Some(pb::Frame {
-            image: Some(pb::frame::Image::Encoded(FRAME.to_vec())),
-        }),
-        mode: pb::QueryingMode::Async as i32,
-        state: HOME_STATE.to_vec(),
-        ..Default::default()
-    }
+    common::step_request(&format!("robot-{session}"), "", pb::QueryingMode::Async)
 }
 
 fn percentile(values: &mut [f64], p: f64) -> f64 {
