@@ -167,8 +167,8 @@ impl Admission {
         })
     }
 
-    /// A job of `rows` rows left the queue: the model thread took it, or it
-    /// never reached the queue.
+    /// A job of `rows` rows never reached the queue (it was full); one the
+    /// model thread takes is [`Admission::taken`].
     pub fn dequeued(&self, rows: usize) {
         self.queued_rows.fetch_sub(rows, Ordering::SeqCst);
     }
