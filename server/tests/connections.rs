@@ -68,9 +68,13 @@ async fn connections_beyond_the_cap_are_refused_with_the_reason_and_freed_slots_
         .await
         .expect_err("a gRPC client over the cap is refused");
     // tonic: RESOURCE_EXHAUSTED with the GOAWAY's debug data as its source, or,
-    // when it sees the close before it has read the GOAWAY, CANCELLED.
+    // when it sees the close before it has read the GOAWAY, CANCELLED ("connection
+    // closed", or "connection was not ready" when the close came before the
+    // HTTP/2 handshake finished).
     assert!(
-        err.contains("--max-connections") || err.contains("connection closed"),
+        err.contains("--max-connections")
+            || err.contains("connection closed")
+            || err.contains("connection was not ready"),
         "{err}"
     );
 
