@@ -6,6 +6,8 @@
 //! - [`model`]: ViT + encoder-decoder on candle, split into `encode_images`
 //!   (a shared [`ImageState`] per frame), `prefill` and `decode_step` so a
 //!   scheduler can batch queries across robots.
+//! - [`fast_exp`]: a vectorizable exponential and QuickGELU for the inference kernels.
+//! - [`spatial_softmax`]: the keypoints' spatial softmax in one CPU pass, for inference.
 //! - [`decoding`]: constrained greedy decoding with continuous batching, and beam search.
 //! - [`checkpoint`]: checkpoint directories (`config.json`, `model.safetensors`,
 //!   `tokenizer.json`), loading with named errors, and `init` of untrained ones.
@@ -24,12 +26,14 @@ pub mod dataset;
 pub mod decoding;
 pub mod error;
 pub mod eval;
+pub mod fast_exp;
 pub mod image_input;
 pub mod model;
 pub mod motion;
 pub mod nn;
 pub mod policy;
 pub mod prompts;
+pub mod spatial_softmax;
 pub mod stats;
 pub mod threads;
 pub mod training;

@@ -22,6 +22,7 @@ use crate::nn::{
     additive_mask, attention, embedding_table, lookup, merge_heads, single_query_attention,
     softmax_last_dim, split_heads, Kernels, LayerNorm, Linear, Mlp,
 };
+use crate::spatial_softmax;
 use crate::stats::{ModelStats, StatsSnapshot};
 
 /// Keys and values of one attention layer, each `[B, H, T, Dh]`.
@@ -84,7 +85,10 @@ impl EncoderBlock {
         };
         let a = merge_heads(&attention(&q, &keys, &values, mask, kernels)?)?;
         let x = (x + self.attn.out.forward(&a)?)?;
-        let x = (&x + self.mlp.forward(&self.norm2.forward(&x, kernels)?)?)?;
+        let x = (&x
+            + self
+                .mlp
+                .forward(&self.norm2.forward(&x, kernels)?, kernels)?)?;
         Ok((x, (k, v)))
     }
 }
@@ -160,7 +164,10 @@ impl DecoderBlock {
             kernels,
         )?)?;
         let x = (&x + self.cross_out.forward(&a)?)?;
-        let x = (&x + self.mlp.forward(&self.norm3.forward(&x, kernels)?)?)?;
+        let x = (&x
+            + self
+                .mlp
+                .forward(&self.norm3.forward(&x, kernels)?, kernels)?)?;
         Ok((x, (keys, values)))
     }
 }
@@ -464,6 +471,8 @@ struct KeypointToken {
     embed: Linear,
     /// `[S·S, 2]` pixel centres, row-major, x then y.
     grid: Tensor,
+    /// The `S` pixel centres along either axis.
+    centres: Vec<f32>,
 }
 
 /// Starting scale of the keypoint colour scores: a strongly coloured pixel
@@ -479,8 +488,9 @@ impl KeypointToken {
         }
         let s = cfg.image_size;
         let centre = |i: usize| (2.0 * i as f32 + 1.0) / s as f32 - 1.0;
+        let centres: Vec<f32> = (0..s).map(centre).collect();
         let grid: Vec<f32> = (0..s * s)
-            .flat_map(|n| [centre(n % s), centre(n / s)])
+            .flat_map(|n| [centres[n % s], centres[n / s]])
             .collect();
         let scores_vb = vit_vb.pp("keypoint_scores");
         let init = candle_nn::Init::Randn {
@@ -492,11 +502,23 @@ impl KeypointToken {
             score_bias: scores_vb.get_with_hints(k, "bias", candle_nn::Init::Const(0.0))?,
             embed: Linear::new(vit_vb.pp("keypoint_embed"), 2 * k, cfg.width)?,
             grid: Tensor::from_vec(grid, (s * s, 2), vit_vb.device())?,
+            centres,
         }))
     }
 
     /// Centred pixels `[B, 3, S, S]` → keypoint coordinates `[B, K, 2]`.
     fn coordinates(&self, pixels: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        if kernels == Kernels::Fused {
+            let fused = spatial_softmax::keypoint_coordinates(
+                pixels,
+                &self.score_weight,
+                &self.score_bias,
+                &self.centres,
+            )?;
+            if let Some(coordinates) = fused {
+                return Ok(coordinates);
+            }
+        }
         let (b, c, h, w) = pixels.dims4()?;
         let k = self.score_bias.dim(0)?;
         // [K, 3] × [B, 3, S·S] → [B, K, S·S], contiguous: scoring in this

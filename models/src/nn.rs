@@ -165,7 +165,7 @@ pub fn single_query_attention(
 
 /// The f32 values of a contiguous tensor's CPU storage; `None` on another
 /// device or dtype.
-fn cpu_f32<'a>(
+pub(crate) fn cpu_f32<'a>(
     storage: &'a candle_core::Storage,
     layout: &candle_core::Layout,
 ) -> Option<&'a [f32]> {
@@ -279,12 +279,33 @@ pub enum Activation {
 }
 
 impl Activation {
-    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+    pub fn apply(self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         match self {
-            Activation::QuickGelu => x * candle_nn::ops::sigmoid(&(x * 1.702)?)?,
+            Activation::QuickGelu => {
+                if kernels == Kernels::Fused {
+                    if let Some(out) = fused_quick_gelu(x)? {
+                        return Ok(out);
+                    }
+                }
+                x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+            }
             Activation::GeluTanh => x.gelu(),
         }
     }
+}
+
+/// QuickGELU in one pass over a copy of `x` (`fast_exp`): five times fewer
+/// passes over memory than the tensor ops and a vectorized exponential. CPU
+/// and f32 only; `None` otherwise.
+fn fused_quick_gelu(x: &Tensor) -> Result<Option<Tensor>> {
+    let x = x.contiguous()?;
+    let (storage, layout) = x.storage_and_layout();
+    let Some(values) = cpu_f32(&storage, layout) else {
+        return Ok(None);
+    };
+    let mut out = values.to_vec();
+    crate::fast_exp::quick_gelu_in_place(&mut out);
+    Ok(Some(Tensor::from_vec(out, x.shape(), x.device())?))
 }
 
 #[derive(Debug, Clone)]
@@ -308,9 +329,9 @@ impl Mlp {
         })
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, kernels: Kernels) -> Result<Tensor> {
         self.fc2
-            .forward(&self.activation.apply(&self.fc1.forward(x)?)?)
+            .forward(&self.activation.apply(&self.fc1.forward(x)?, kernels)?)
     }
 }
 

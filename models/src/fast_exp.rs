@@ -1,0 +1,129 @@
+//! Exponentials for the inference kernels: a polynomial without branches or
+//! library calls, so loops over it compile to vector instructions, where
+//! `f32::exp` is one library call per element. Profiled on the shipped
+//! checkpoint (`models/README.md`), `exp` behind the keypoints' spatial
+//! softmax and the MLPs' QuickGELU took a third of a frame's encoding.
+
+/// Lanes the kernels' loops are written in, so they compile to vector instructions.
+pub const LANES: usize = 8;
+
+/// `e^x` for `x ≤ 0` to within about 2 ulp (Cephes' `expf` polynomial after
+/// range reduction by `ln 2`). Below −87.3 it returns `e^−87.3` (about 10⁻³⁸).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HIGH: f32 = 0.693_359_4;
+    const LN2_LOW: f32 = -2.121_944_4e-4;
+    // Adding 1.5 × 2²³ rounds to the nearest integer in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.3, 0.0);
+    let shifted = x * LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = x - n * LN2_HIGH - n * LN2_LOW;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    let mantissa = p * r * r + r + 1.0;
+    let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) as u32;
+    mantissa * f32::from_bits(exponent << 23)
+}
+
+/// The logistic function `1 / (1 + e^−x)`, from `e^−|x|` so the exponential
+/// never overflows.
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    let e = exp_nonpositive(-x.abs());
+    let positive = 1.0 / (1.0 + e);
+    if x >= 0.0 {
+        positive
+    } else {
+        e * positive
+    }
+}
+
+/// `x · σ(1.702 x)` (QuickGELU) of every element, in place.
+pub fn quick_gelu_in_place(values: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just found to support AVX2.
+        return unsafe { quick_gelu_avx2(values) };
+    }
+    quick_gelu_portable(values)
+}
+
+/// The same operations in the same order as [`quick_gelu_portable`], so the
+/// same bits, with twice the lanes per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn quick_gelu_avx2(values: &mut [f32]) {
+    quick_gelu_portable(values)
+}
+
+#[inline(always)]
+fn quick_gelu_portable(values: &mut [f32]) {
+    let mut chunks = values.chunks_exact_mut(LANES);
+    for chunk in chunks.by_ref() {
+        for x in chunk.iter_mut() {
+            *x *= sigmoid(1.702 * *x);
+        }
+    }
+    for x in chunks.into_remainder() {
+        *x *= sigmoid(1.702 * *x);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_exponential_is_within_a_few_ulp_of_the_library_one() {
+        let mut worst = 0f32;
+        for i in 0..=87_000 {
+            let x = -(i as f32) / 1000.0;
+            let (ours, exact) = (exp_nonpositive(x), x.exp());
+            worst = worst.max((ours - exact).abs() / exact);
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1e4) < 1e-37);
+        assert!(exp_nonpositive(f32::NEG_INFINITY) < 1e-37);
+    }
+
+    #[test]
+    fn quick_gelu_matches_the_library_exponential_and_saturates() {
+        let mut values: Vec<f32> = (-2000..=2000).map(|i| i as f32 / 100.0).collect();
+        let exact: Vec<f32> = values
+            .iter()
+            .map(|&x| x / (1.0 + (-1.702 * x).exp()))
+            .collect();
+        quick_gelu_in_place(&mut values);
+        for (ours, exact) in values.iter().zip(&exact) {
+            assert!(
+                (ours - exact).abs() <= 1e-6 * exact.abs().max(1.0),
+                "{ours} vs {exact}"
+            );
+        }
+        let mut extremes = [-1e30f32, 1e30, 0.0];
+        quick_gelu_in_place(&mut extremes);
+        assert!(extremes[0].abs() < 1e-6, "{}", extremes[0]);
+        assert_eq!(extremes[1..], [1e30, 0.0]);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vector_build_gives_the_portable_bits() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let original: Vec<f32> = (0..1003)
+            .map(|i| ((i * 37) % 200) as f32 / 10.0 - 10.0)
+            .collect();
+        let (mut portable, mut vector) = (original.clone(), original);
+        quick_gelu_portable(&mut portable);
+        // SAFETY: AVX2 support was checked above.
+        unsafe { quick_gelu_avx2(&mut vector) };
+        assert_eq!(portable, vector);
+    }
+}
