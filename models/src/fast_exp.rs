@@ -8,15 +8,16 @@
 pub const LANES: usize = 8;
 
 /// `e^x` for `x ≤ 0` to within about 2 ulp (Cephes' `expf` polynomial after
-/// range reduction by `ln 2`). Below −87.3 it returns `e^−87.3` (about 10⁻³⁸).
+/// range reduction by `ln 2`); 0 below −87.3, where `e^x` leaves the normal
+/// floats, so a masked (−∞) score gets exactly no weight.
 #[inline(always)]
-pub fn exp_nonpositive(x: f32) -> f32 {
+pub fn exp_nonpositive(x_in: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
     const LN2_HIGH: f32 = 0.693_359_4;
     const LN2_LOW: f32 = -2.121_944_4e-4;
     // Adding 1.5 × 2²³ rounds to the nearest integer in the low mantissa bits.
     const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.3, 0.0);
+    let x = x_in.clamp(-87.3, 0.0);
     let shifted = x * LOG2_E + ROUND;
     let n = shifted - ROUND;
     let r = x - n * LN2_HIGH - n * LN2_LOW;
@@ -26,7 +27,12 @@ pub fn exp_nonpositive(x: f32) -> f32 {
         + 5.000_000_1e-1;
     let mantissa = p * r * r + r + 1.0;
     let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) as u32;
-    mantissa * f32::from_bits(exponent << 23)
+    let e = mantissa * f32::from_bits(exponent << 23);
+    if x_in < -87.3 {
+        0.0
+    } else {
+        e
+    }
 }
 
 /// The logistic function `1 / (1 + e^−x)`, from `e^−|x|` so the exponential
@@ -73,6 +79,45 @@ fn quick_gelu_portable(values: &mut [f32]) {
     }
 }
 
+/// Softmax of each `row_len` run of `values`, in place: the row's maximum,
+/// then `e^(x − max)` and their sum, then the division.
+pub fn softmax_rows_in_place(values: &mut [f32], row_len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just found to support AVX2.
+        return unsafe { softmax_rows_avx2(values, row_len) };
+    }
+    softmax_rows_portable(values, row_len)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn softmax_rows_avx2(values: &mut [f32], row_len: usize) {
+    softmax_rows_portable(values, row_len)
+}
+
+#[inline(always)]
+fn softmax_rows_portable(values: &mut [f32], row_len: usize) {
+    for row in values.chunks_exact_mut(row_len) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut lanes = [0f32; LANES];
+        let mut chunks = row.chunks_exact_mut(LANES);
+        for chunk in chunks.by_ref() {
+            for i in 0..LANES {
+                chunk[i] = exp_nonpositive(chunk[i] - max);
+                lanes[i] += chunk[i];
+            }
+        }
+        let mut total = 0f32;
+        for x in chunks.into_remainder() {
+            *x = exp_nonpositive(*x - max);
+            total += *x;
+        }
+        let scale = 1.0 / (lanes.iter().sum::<f32>() + total);
+        row.iter_mut().for_each(|x| *x *= scale);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -87,8 +132,9 @@ mod tests {
         }
         assert!(worst < 5e-7, "relative error {worst}");
         assert_eq!(exp_nonpositive(0.0), 1.0);
-        assert!(exp_nonpositive(-1e4) < 1e-37);
-        assert!(exp_nonpositive(f32::NEG_INFINITY) < 1e-37);
+        assert_eq!(exp_nonpositive(-1e4), 0.0);
+        assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
+        assert!(exp_nonpositive(f32::NAN).is_nan());
     }
 
     #[test]
@@ -107,8 +153,32 @@ mod tests {
         }
         let mut extremes = [-1e30f32, 1e30, 0.0];
         quick_gelu_in_place(&mut extremes);
-        assert!(extremes[0].abs() < 1e-6, "{}", extremes[0]);
-        assert_eq!(extremes[1..], [1e30, 0.0]);
+        assert_eq!(extremes, [-0.0, 1e30, 0.0]);
+    }
+
+    #[test]
+    fn softmax_rows_sum_to_one_and_masked_entries_get_nothing() {
+        // Rows of 11: a whole number of lanes and a tail.
+        let mut values: Vec<f32> = (0..33).map(|i| ((i * 7) % 13) as f32 - 6.0).collect();
+        values[4] = f32::NEG_INFINITY;
+        let exact: Vec<f32> = values
+            .chunks(11)
+            .flat_map(|row| {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let total: f32 = row.iter().map(|x| (x - max).exp()).sum();
+                row.iter()
+                    .map(move |x| (x - max).exp() / total)
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        softmax_rows_in_place(&mut values, 11);
+        assert_eq!(values[4], 0.0);
+        for (ours, exact) in values.iter().zip(&exact) {
+            assert!((ours - exact).abs() < 1e-6, "{ours} vs {exact}");
+        }
+        for row in values.chunks(11) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        }
     }
 
     #[cfg(target_arch = "x86_64")]

@@ -1,6 +1,7 @@
 //! Transformer building blocks. Every op here has a backward pass in candle
 //! when `Kernels::Differentiable` is chosen (training); `Kernels::Fused` uses
-//! candle's fused layer-norm and softmax, which are faster but not
+//! candle's fused layer-norm and this crate's one-pass softmax, QuickGELU
+//! (`fast_exp`) and single-query attention, which are faster but not
 //! differentiable (STACK-NOTES.md), for inference.
 
 use candle_core::{DType, Result, Tensor, D};
@@ -96,7 +97,10 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
 
 pub fn softmax_last_dim(x: &Tensor, kernels: Kernels) -> Result<Tensor> {
     match kernels {
-        Kernels::Fused => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
+        Kernels::Fused => match fused_softmax_last_dim(x)? {
+            Some(out) => Ok(out),
+            None => candle_nn::ops::softmax_last_dim(&x.contiguous()?),
+        },
         Kernels::Differentiable => {
             let max = x.max_keepdim(D::Minus1)?;
             let e = x.broadcast_sub(&max)?.exp()?;
@@ -294,17 +298,32 @@ impl Activation {
     }
 }
 
-/// QuickGELU in one pass over a copy of `x` (`fast_exp`): five times fewer
-/// passes over memory than the tensor ops and a vectorized exponential. CPU
-/// and f32 only; `None` otherwise.
+/// The last dimension's softmax with the vectorized exponential (`fast_exp`).
+fn fused_softmax_last_dim(x: &Tensor) -> Result<Option<Tensor>> {
+    match x.dims().last() {
+        Some(&row_len) if row_len > 0 => on_cpu_copy(x, |values| {
+            crate::fast_exp::softmax_rows_in_place(values, row_len)
+        }),
+        _ => Ok(None),
+    }
+}
+
+/// QuickGELU in one pass (`fast_exp`): five times fewer passes over memory
+/// than the tensor ops, and a vectorized exponential.
 fn fused_quick_gelu(x: &Tensor) -> Result<Option<Tensor>> {
+    on_cpu_copy(x, crate::fast_exp::quick_gelu_in_place)
+}
+
+/// `f` applied in place to a copy of `x`'s values, as a tensor of `x`'s
+/// shape; `None` unless `x` is f32 on the CPU.
+fn on_cpu_copy(x: &Tensor, f: impl FnOnce(&mut [f32])) -> Result<Option<Tensor>> {
     let x = x.contiguous()?;
     let (storage, layout) = x.storage_and_layout();
     let Some(values) = cpu_f32(&storage, layout) else {
         return Ok(None);
     };
     let mut out = values.to_vec();
-    crate::fast_exp::quick_gelu_in_place(&mut out);
+    f(&mut out);
     Ok(Some(Tensor::from_vec(out, x.shape(), x.device())?))
 }
 
