@@ -44,6 +44,20 @@ fn invalid(msg: impl Into<String>) -> ModelError {
     ModelError::InvalidFrame(msg.into())
 }
 
+/// A frame's width × height as its header or fields state it, without
+/// decoding; `None` where the header cannot be read (decoding then says why).
+pub fn frame_pixels_stated(frame: Frame<'_>) -> Option<u64> {
+    let (width, height) = match frame {
+        Frame::Encoded(bytes) => ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .ok()?
+            .into_dimensions()
+            .ok()?,
+        Frame::Rgb8 { width, height, .. } => (width, height),
+    };
+    Some(width as u64 * height as u64)
+}
+
 /// Decodes a frame into RGB8, checking format, size and byte count.
 pub fn decode_frame(frame: Frame<'_>) -> Result<RgbImage> {
     match frame {
@@ -185,6 +199,23 @@ mod tests {
                 .unwrap(),
             1.0
         );
+    }
+
+    #[test]
+    fn a_frame_states_its_pixels_before_decoding() {
+        assert_eq!(
+            frame_pixels_stated(Frame::Encoded(&png(40, 30))),
+            Some(1200)
+        );
+        let raw = [0u8; 12];
+        let frame = Frame::Rgb8 {
+            data: &raw,
+            width: 2,
+            height: 2,
+        };
+        assert_eq!(frame_pixels_stated(frame), Some(4));
+        assert_eq!(frame_pixels_stated(Frame::Encoded(b"\x89PNG\r\n")), None);
+        assert_eq!(frame_pixels_stated(Frame::Encoded(&[])), None);
     }
 
     #[test]

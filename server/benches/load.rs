@@ -10,9 +10,10 @@
 //! p50/p99) with each mode's p50 over flat's taken within a round. Async rows
 //! also give the share of steps whose previous motion was ready when the step
 //! arrived (from `rth_motion_waits_total`, where the server has it).
-//! At one closed-loop robot each round also times a flat step on the model
-//! alone (same checkpoint, same thread count) for the end-to-end over
-//! model-only ratio.
+//! At one closed-loop robot each round also alternates flat steps over gRPC
+//! with flat steps on the model alone (same checkpoint, frame, state and
+//! thread count) for the end-to-end over model-only ratio, and splits the
+//! server's part of a step by the timings in its replies.
 //! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`.
 
 mod common;
@@ -113,13 +114,11 @@ async fn drive(
 
 /// One flat step of one robot on the model alone (encode, prefill, decode; no
 /// frame decoding, no network), on a pool of `threads` like the server's.
-fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool) -> f64 {
-    let s = policy.config.architecture.image_size;
-    let pixels = Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu).unwrap();
+fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool, pixels: &Tensor) -> f64 {
     pool.install(|| {
         let t = Instant::now();
         let images = policy
-            .encode_pixels(&[pixels], &policy.zero_states(1))
+            .encode_pixels(&[pixels.clone()], &[common::HOME_STATE.to_vec()])
             .unwrap();
         let input = StepInput {
             image: &images[0],
@@ -129,6 +128,84 @@ fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool) -> f64 {
         policy.step(&[input], StepMode::Flat).unwrap();
         t.elapsed().as_secs_f64() * 1e3
     })
+}
+
+/// Where one robot's flat step spends its time beyond the model, milliseconds per step.
+#[derive(Default)]
+struct Overhead {
+    client: Vec<f64>,
+    model_alone: Vec<f64>,
+    ratio: Vec<f64>,
+    /// Client latency minus the server's own total: gRPC, HTTP/2 and the network stack.
+    transport: Vec<f64>,
+    /// The server's total minus queue wait and model time: validation, frame decoding, replies.
+    handling: Vec<f64>,
+    queue: Vec<f64>,
+    server_model: Vec<f64>,
+    /// A `GetModel` call's round trip: the gRPC floor of any call.
+    empty_call: Vec<f64>,
+    /// Decoding the frame into model input, timed on its own.
+    frame_decoding: Vec<f64>,
+}
+
+impl Overhead {
+    /// `pairs` alternating steps, one over gRPC and one on the model alone on the
+    /// same frame and state, so each ratio is taken within the same moment.
+    async fn measure(
+        &mut self,
+        client: &PolicyClient<tonic::transport::Channel>,
+        policy: &Policy,
+        pool: &rayon::ThreadPool,
+        pixels: &Tensor,
+        pairs: usize,
+    ) {
+        let mut c = client.clone();
+        for _ in 0..pairs {
+            let req = common::step_request("overhead", "", pb::QueryingMode::Flat);
+            let t = Instant::now();
+            let reply = c.step(req).await.expect("step").into_inner();
+            let client_ms = t.elapsed().as_secs_f64() * 1e3;
+            let timings = reply.timings.unwrap_or_default();
+            let alone = model_only_flat_step(policy, pool, pixels);
+            self.client.push(client_ms);
+            self.model_alone.push(alone);
+            self.ratio.push(client_ms / alone);
+            self.transport.push(client_ms - timings.total_ms);
+            self.handling
+                .push(timings.total_ms - timings.queue_wait_ms - timings.model_ms);
+            self.queue.push(timings.queue_wait_ms);
+            self.server_model.push(timings.model_ms);
+            let t = Instant::now();
+            c.get_model(pb::GetModelRequest {})
+                .await
+                .expect("get model");
+            self.empty_call.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            policy
+                .frame_pixels(rth_models::Frame::Encoded(common::FRAME))
+                .unwrap();
+            self.frame_decoding.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+
+    fn print(self) {
+        println!(
+            "1 robot, flat, {} alternating pairs: server p50 {:.2} ms over gRPC, model alone {:.2} ms; end-to-end / model-only {:.2} (median of pair ratios)",
+            self.ratio.len(),
+            median(self.client),
+            median(self.model_alone),
+            median(self.ratio),
+        );
+        println!(
+            "  server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms (frame decoding alone {:.3}), gRPC and transport {:.3} ms (an empty GetModel call {:.3}); medians",
+            median(self.server_model),
+            median(self.queue),
+            median(self.handling),
+            median(self.frame_decoding),
+            median(self.transport),
+            median(self.empty_call),
+        );
+    }
 }
 
 /// `rth_motion_waits_total` by outcome, when the server exports it.
@@ -203,8 +280,11 @@ async fn main() {
     let policy =
         rth_models::load_policy(&rth_server::embedded::default_checkpoint(), &Device::Cpu).unwrap();
     let pool = rth_models::threads::model_thread_pool(cfg.threads).unwrap();
-    model_only_flat_step(&policy, &pool);
-    let mut end_to_end = Vec::new();
+    let pixels = policy
+        .frame_pixels(rth_models::Frame::Encoded(common::FRAME))
+        .unwrap();
+    model_only_flat_step(&policy, &pool, &pixels);
+    let mut overhead = Overhead::default();
     let mut rows = Vec::new();
     for (label, n, steps, arrivals) in scenarios {
         let mut runs: Vec<Row> = MODES
@@ -239,11 +319,9 @@ async fn main() {
                 if *name == "flat" {
                     flat_p50 = run.p50_ms;
                     if n == 1 && matches!(arrivals, Arrivals::ClosedLoop) {
-                        let mut model: Vec<f64> = (0..steps)
-                            .map(|_| model_only_flat_step(&policy, &pool))
-                            .collect();
-                        model.sort_by(|a, b| a.total_cmp(b));
-                        end_to_end.push((run.p50_ms, percentile(&model, 0.5)));
+                        overhead
+                            .measure(&client, &policy, &pool, &pixels, steps)
+                            .await;
                     }
                 }
                 let row = &mut runs[i];
@@ -287,12 +365,7 @@ async fn main() {
                 .map_or("-".to_string(), |s| format!("{:.1} %", s * 100.0)),
         );
     }
-    if !end_to_end.is_empty() {
-        println!(
-            "1 robot, flat: server p50 {:.2} ms over gRPC, model alone {:.2} ms, in the same rounds: end-to-end / model-only {:.2}",
-            median(end_to_end.iter().map(|p| p.0).collect()),
-            median(end_to_end.iter().map(|p| p.1).collect()),
-            median(end_to_end.iter().map(|(e, m)| e / m).collect()),
-        );
+    if !overhead.ratio.is_empty() {
+        overhead.print();
     }
 }

@@ -1,6 +1,6 @@
 //! Raw requests from either API become [`ValidStep`]s here: every field is
 //! checked (with an error naming it) and the frame is decoded and resized
-//! once, on a blocking thread. Nothing downstream re-checks.
+//! once (a large frame on a blocking thread). Nothing downstream re-checks.
 
 use std::sync::Arc;
 
@@ -289,11 +289,26 @@ fn decode_slots() -> &'static tokio::sync::Semaphore {
     })
 }
 
-/// Decodes and resizes a frame on a blocking thread.
+/// Frames of at most this many pixels are decoded on the request's own task:
+/// a 96×96 PNG decodes and resizes in about 0.1 ms on this project's machine
+/// kind (`cargo bench -p rth-server --bench load`), less than handing it to a
+/// blocking thread and back costs when that thread has been idle.
+const INLINE_DECODE_PIXELS: u64 = 128 * 128;
+
+/// Decodes and resizes a frame: a small one in place, a larger one on a
+/// blocking thread, at most one per core at a time.
 pub async fn frame_pixels(
     policy: &Arc<Policy>,
     frame: FrameInput,
 ) -> Result<(FrameInput, Tensor), ServeError> {
+    let small = rth_models::image_input::frame_pixels_stated(frame.as_frame())
+        .is_some_and(|pixels| pixels <= INLINE_DECODE_PIXELS);
+    if small {
+        let pixels = policy
+            .frame_pixels(frame.as_frame())
+            .map_err(|e| ServeError::from_model("frame", e))?;
+        return Ok((frame, pixels));
+    }
     let policy = policy.clone();
     let _slot = decode_slots()
         .acquire()
@@ -433,6 +448,39 @@ mod tests {
             message(&reads, &[0.0; 3]).contains("state: has 3 values; the model reads 5: hand_x")
         );
         assert!(message(&reads, &[0.0, 0.0, f32::INFINITY, 0.0, 0.0]).contains("value 2"));
+    }
+
+    fn png(width: u32, height: u32) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(width, height, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    }
+
+    #[tokio::test]
+    async fn small_frames_decode_in_place_and_large_ones_on_a_blocking_thread_alike() {
+        let policy = Arc::new(policy(rth_models::UNTRAINED_CHECKPOINT_DIR));
+        // Either side of the in-place limit, and one that cannot be read at all.
+        for (width, height) in [(96, 96), (128, 128), (129, 128), (640, 480)] {
+            let bytes = png(width, height);
+            assert_eq!(
+                rth_models::image_input::frame_pixels_stated(Frame::Encoded(&bytes))
+                    .is_some_and(|p| p <= INLINE_DECODE_PIXELS),
+                width * height <= 128 * 128
+            );
+            let expected = policy.frame_pixels(Frame::Encoded(&bytes)).unwrap();
+            let (kept, pixels) = frame_pixels(&policy, FrameInput::Encoded(bytes.clone()))
+                .await
+                .unwrap();
+            assert_eq!(kept.into_bytes(), bytes);
+            let diff = rth_models::nn::max_abs_diff(&pixels, &expected).unwrap();
+            assert_eq!(diff, 0.0, "{width}x{height}");
+        }
+        let err = frame_pixels(&policy, FrameInput::Encoded(b"not an image".to_vec()))
+            .await
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("frame"), "{err}");
     }
 
     #[test]

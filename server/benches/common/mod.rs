@@ -5,8 +5,8 @@ use rth_proto::v1 as pb;
 
 /// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
 /// which the embedded checkpoint reads beside each frame.
-const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
-const FRAME: &[u8] = include_bytes!("../../../models/tests/fixtures/tabletop.png");
+pub const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
+pub const FRAME: &[u8] = include_bytes!("../../../models/tests/fixtures/tabletop.png");
 
 /// A step of `session` (in `episode`; empty for the session's current one)
 /// on the fixture frame, task "pick the red cube".
