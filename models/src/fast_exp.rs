@@ -24,7 +24,7 @@ pub fn exp_nonpositive(x_in: f32) -> f32 {
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1;
+        + 0.5;
     let mantissa = p * r * r + r + 1.0;
     let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) as u32;
     let e = mantissa * f32::from_bits(exponent << 23);

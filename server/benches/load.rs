@@ -118,7 +118,7 @@ fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool, pixels: &Tens
     pool.install(|| {
         let t = Instant::now();
         let images = policy
-            .encode_pixels(&[pixels.clone()], &[common::HOME_STATE.to_vec()])
+            .encode_pixels(std::slice::from_ref(pixels), &[common::HOME_STATE.to_vec()])
             .unwrap();
         let input = StepInput {
             image: &images[0],
