@@ -14,7 +14,8 @@
 //! with flat steps on the model alone (same checkpoint, frame, state and
 //! thread count) for the end-to-end over model-only ratio, and splits the
 //! server's part of a step by the timings in its replies.
-//! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`.
+//! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`;
+//! `RTH_MODEL_THREADS` and `RTH_MAX_BATCH` set the engine as they do the server's.
 
 mod common;
 
@@ -240,6 +241,17 @@ async fn main() {
     // Latency under load is the measurement here: admit everything.
     cfg.max_queue_wait_ms = 30_000;
     cfg.max_sessions = 100_000;
+    // The server's own variables pick the engine's threads and batch here too.
+    for (var, field) in [
+        ("RTH_MODEL_THREADS", &mut cfg.threads),
+        ("RTH_MAX_BATCH", &mut cfg.max_batch),
+    ] {
+        if let Ok(value) = std::env::var(var) {
+            *field = value
+                .parse()
+                .unwrap_or_else(|_| panic!("{var} must be a whole number, got {value:?}"));
+        }
+    }
     let server = rth_server::start(cfg.clone()).await.unwrap();
     server.wait_ready(Duration::from_secs(60)).await.unwrap();
     let addr = format!("http://{}", server.grpc_addr);
