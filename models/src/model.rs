@@ -261,7 +261,6 @@ impl DecodeBatch {
             first_column: self.columns,
             position: 0,
         });
-        self.cross = None;
         Ok(self.rows.len() - 1)
     }
 
@@ -274,6 +273,7 @@ impl DecodeBatch {
                 self.rows.len()
             )));
         }
+        let stacked_all = self.stacked_rows() == self.rows.len();
         let rows: Vec<DecodeRow> = indices
             .iter()
             .map(|&i| {
@@ -309,13 +309,54 @@ impl DecodeBatch {
         for r in self.rows.iter_mut() {
             r.first_column -= drop;
         }
-        if let Some((cross, mask)) = self.cross.take() {
+        if let Some((cross, mask)) = self.cross.take().filter(|_| stacked_all) {
             let cross = cross
                 .iter()
                 .map(|(k, v)| Ok((k.index_select(&ids, 0)?, v.index_select(&ids, 0)?)))
                 .collect::<candle_core::Result<Vec<_>>>()?;
             self.cross = Some((cross, mask.index_select(&ids, 0)?));
         }
+        Ok(())
+    }
+
+    /// Rows whose cross keys/values are in the stack: the first ones; rows
+    /// that joined since are stacked at the next decode step.
+    fn stacked_rows(&self) -> usize {
+        self.cross.as_ref().map_or(0, |(_, mask)| mask.dims()[0])
+    }
+
+    /// Brings the stacked cross keys/values up to the batch's rows. Rows that
+    /// joined since the last step are stacked on their own, padded to the
+    /// stack's length, and appended in one copy; only a row longer than the
+    /// stack restacks every row (as does the first step).
+    fn stack_joined(&mut self, layers: usize) -> Result<()> {
+        let stacked = self.stacked_rows();
+        if stacked == self.rows.len() && self.cross.is_some() {
+            return Ok(());
+        }
+        let joined: Vec<&PrefilledQuery> = self.rows[stacked..]
+            .iter()
+            .map(|r| r.query.as_ref())
+            .collect();
+        let stack_len = self.cross.as_ref().map(|(_, mask)| mask.dims()[3]);
+        self.cross = Some(match (self.cross.take(), stack_len) {
+            (Some((cross, mask)), Some(len)) if joined.iter().all(|q| q.cross_len() <= len) => {
+                let (rows, rows_mask) = stack_cross(&joined, layers, len, &self.device)?;
+                let cross = cross
+                    .iter()
+                    .zip(&rows)
+                    .map(|((k, v), (rk, rv))| {
+                        Ok((Tensor::cat(&[k, rk], 0)?, Tensor::cat(&[v, rv], 0)?))
+                    })
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                (cross, Tensor::cat(&[&mask, &rows_mask], 0)?)
+            }
+            _ => {
+                let all: Vec<&PrefilledQuery> =
+                    self.rows.iter().map(|r| r.query.as_ref()).collect();
+                stack_cross(&all, layers, 0, &self.device)?
+            }
+        });
         Ok(())
     }
 
@@ -350,13 +391,20 @@ fn length_groups(sorted: &[usize], len: impl Fn(usize) -> usize, limit: usize) -
 }
 
 /// Stacks cross-attention keys/values `[image; prompt]` of several queries,
-/// padded to the longest, with the additive mask `[B, 1, 1, M]` that hides the padding.
+/// padded to the longest or to `at_least` positions, with the additive mask
+/// `[B, 1, 1, M]` that hides the padding.
 fn stack_cross(
     queries: &[&PrefilledQuery],
     layers: usize,
+    at_least: usize,
     device: &Device,
 ) -> candle_core::Result<(Vec<KeyValues>, Tensor)> {
-    let longest = queries.iter().map(|q| q.cross_len()).max().unwrap_or(0);
+    let longest = queries
+        .iter()
+        .map(|q| q.cross_len())
+        .max()
+        .unwrap_or(0)
+        .max(at_least);
     let mut stacked = Vec::with_capacity(layers);
     for layer in 0..layers {
         let mut ks = Vec::with_capacity(queries.len());
@@ -892,11 +940,7 @@ impl RthModel {
             )));
         }
         let b = batch.len();
-        if batch.cross.is_none() {
-            let queries: Vec<&PrefilledQuery> =
-                batch.rows.iter().map(|r| r.query.as_ref()).collect();
-            batch.cross = Some(stack_cross(&queries, self.decoder.len(), &self.device)?);
-        }
+        batch.stack_joined(self.decoder.len())?;
         let ids = Tensor::from_vec(tokens.to_vec(), (b, 1), &self.device)?;
         let positions: Vec<u32> = batch.rows.iter().map(|r| r.position as u32).collect();
         let positions = Tensor::from_vec(positions, (b, 1), &self.device)?;
@@ -944,7 +988,7 @@ impl RthModel {
                 self.cfg.max_decode_len
             )));
         }
-        let (cross, cross_mask) = stack_cross(queries, self.decoder.len(), &self.device)?;
+        let (cross, cross_mask) = stack_cross(queries, self.decoder.len(), 0, &self.device)?;
         let causal: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j <= i)).collect();
         let self_mask = Tensor::from_vec(additive_mask(&causal), (1, 1, t, t), &self.device)?;
         let mut x = lookup(&self.token_embedding, inputs)?

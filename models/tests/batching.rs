@@ -175,6 +175,57 @@ fn a_query_decodes_the_same_alone_and_in_a_mixed_batch() {
 }
 
 #[test]
+fn rows_joining_one_per_step_or_leaving_before_a_step_decode_as_they_do_alone() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    let jobs = jobs(&policy);
+    // A long prompt first, then shorter ones (appended to the stacked cross
+    // keys/values, padded) and a longer one (which restacks every row).
+    let order = [1, 0, 3, 2, 4, 5];
+    let longest_so_far = |n: usize| {
+        order[..n]
+            .iter()
+            .map(|&i| jobs[i].prompt.len())
+            .max()
+            .unwrap()
+    };
+    assert!(jobs[order[1]].prompt.len() < longest_so_far(1));
+    assert!(jobs[order[3]].prompt.len() > longest_so_far(3));
+    let mut batch = GreedyBatch::new(&policy.model, true);
+    let mut results: Vec<Option<Finished<usize>>> = (0..jobs.len()).map(|_| None).collect();
+    // Action query 2's caller goes away just after query 4 joined, before
+    // that row's cross keys/values are stacked.
+    let dropped = 2;
+    let mut joining = order.iter();
+    while let Some(&i) = joining.next() {
+        batch
+            .join(i, jobs[i].kind, prefill_alone(&policy, &pixels, &jobs[i]))
+            .unwrap();
+        if i == 4 {
+            batch.retain(|&tag| tag != dropped).unwrap();
+        }
+        for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+            let tag = f.tag;
+            results[tag] = Some(f);
+        }
+    }
+    while !batch.is_empty() {
+        for f in batch.step(&policy.model, &policy.constraints).unwrap() {
+            let tag = f.tag;
+            results[tag] = Some(f);
+        }
+    }
+    for (i, got) in results.into_iter().enumerate() {
+        if i == dropped {
+            assert!(got.is_none(), "query {i} was dropped");
+            continue;
+        }
+        let reference = alone(&policy, &pixels, &jobs[i]);
+        assert_close(&reference, &got.unwrap(), &format!("query {i}"));
+    }
+}
+
+#[test]
 fn action_queries_emit_exactly_one_bin_per_dimension_and_motions_parse() {
     let policy = policy();
     let pixels = frames(&policy, 3);
