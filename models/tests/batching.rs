@@ -196,8 +196,7 @@ fn rows_joining_one_per_step_or_leaving_before_a_step_decode_as_they_do_alone() 
     // Action query 2's caller goes away just after query 4 joined, before
     // that row's cross keys/values are stacked.
     let dropped = 2;
-    let mut joining = order.iter();
-    while let Some(&i) = joining.next() {
+    for &i in &order {
         batch
             .join(i, jobs[i].kind, prefill_alone(&policy, &pixels, &jobs[i]))
             .unwrap();
