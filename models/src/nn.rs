@@ -167,19 +167,32 @@ pub fn single_query_attention(
     weights.transpose(2, 3)?.broadcast_mul(v)?.sum_keepdim(2)
 }
 
-/// The f32 values of a contiguous tensor's CPU storage; `None` on another
-/// device or dtype.
-pub(crate) fn cpu_f32<'a>(
-    storage: &'a candle_core::Storage,
-    layout: &candle_core::Layout,
-) -> Option<&'a [f32]> {
-    let candle_core::Storage::Cpu(cpu) = storage else {
-        return None;
-    };
-    let start = layout.start_offset();
-    cpu.as_slice::<f32>()
-        .ok()
-        .map(|values| &values[start..start + layout.shape().elem_count()])
+/// A CPU kernel: `f` computes the values of an f32 tensor of `shape` from
+/// the f32 values of `inputs` (made contiguous); `None` where an input is on
+/// another device or of another dtype.
+pub(crate) fn cpu_f32_kernel<const N: usize>(
+    inputs: [&Tensor; N],
+    shape: impl Into<candle_core::Shape>,
+    f: impl FnOnce([&[f32]; N]) -> Vec<f32>,
+) -> Result<Option<Tensor>> {
+    let device = inputs[0].device().clone();
+    let contiguous = inputs
+        .iter()
+        .map(|t| t.contiguous())
+        .collect::<Result<Vec<_>>>()?;
+    let guards: Vec<_> = contiguous.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices: [&[f32]; N] = [&[]; N];
+    for (slot, (storage, layout)) in slices.iter_mut().zip(&guards) {
+        let candle_core::Storage::Cpu(cpu) = &**storage else {
+            return Ok(None);
+        };
+        let Ok(values) = cpu.as_slice::<f32>() else {
+            return Ok(None);
+        };
+        let start = layout.start_offset();
+        *slot = &values[start..start + layout.shape().elem_count()];
+    }
+    Ok(Some(Tensor::from_vec(f(slices), shape, &device)?))
 }
 
 /// A dot product in eight independent partial sums, which the compiler keeps
@@ -225,42 +238,35 @@ fn fused_single_query_attention(
         Some(m) if m.dims() == [b, 1, 1, t] => Some(m.flatten_all()?.to_vec1::<f32>()?),
         Some(_) => return Ok(None),
     };
-    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
-    let (qs, ql) = q.storage_and_layout();
-    let (ks, kl) = k.storage_and_layout();
-    let (vs, vl) = v.storage_and_layout();
-    let (Some(q), Some(keys), Some(values)) =
-        (cpu_f32(&qs, ql), cpu_f32(&ks, kl), cpu_f32(&vs, vl))
-    else {
-        return Ok(None);
-    };
-    let scale = 1.0 / (dh as f32).sqrt();
-    let mut out = vec![0f32; b * h * dh];
-    let mut scores = vec![0f32; t];
-    for row in 0..b {
-        let row_mask = mask.as_ref().map(|m| &m[row * t..(row + 1) * t]);
-        for head in 0..h {
-            let i = row * h + head;
-            let query = &q[i * dh..(i + 1) * dh];
-            let keys = &keys[i * t * dh..(i + 1) * t * dh];
-            for (j, key) in keys.chunks_exact(dh).enumerate() {
-                scores[j] = dot(query, key) * scale + row_mask.map_or(0.0, |m| m[j]);
-            }
-            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut total = 0f32;
-            for s in scores.iter_mut() {
-                *s = (*s - max).exp();
-                total += *s;
-            }
-            let acc = &mut out[i * dh..(i + 1) * dh];
-            let values = &values[i * t * dh..(i + 1) * t * dh];
-            for (w, value) in scores.iter().zip(values.chunks_exact(dh)) {
-                let w = w / total;
-                acc.iter_mut().zip(value).for_each(|(a, x)| *a += w * x);
+    cpu_f32_kernel([q, k, v], (b, h, 1, dh), |[q, keys, values]| {
+        let scale = 1.0 / (dh as f32).sqrt();
+        let mut out = vec![0f32; b * h * dh];
+        let mut scores = vec![0f32; t];
+        for row in 0..b {
+            let row_mask = mask.as_ref().map(|m| &m[row * t..(row + 1) * t]);
+            for head in 0..h {
+                let i = row * h + head;
+                let query = &q[i * dh..(i + 1) * dh];
+                let keys = &keys[i * t * dh..(i + 1) * t * dh];
+                for (j, key) in keys.chunks_exact(dh).enumerate() {
+                    scores[j] = dot(query, key) * scale + row_mask.map_or(0.0, |m| m[j]);
+                }
+                let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut total = 0f32;
+                for s in scores.iter_mut() {
+                    *s = (*s - max).exp();
+                    total += *s;
+                }
+                let acc = &mut out[i * dh..(i + 1) * dh];
+                let values = &values[i * t * dh..(i + 1) * t * dh];
+                for (w, value) in scores.iter().zip(values.chunks_exact(dh)) {
+                    let w = w / total;
+                    acc.iter_mut().zip(value).for_each(|(a, x)| *a += w * x);
+                }
             }
         }
-    }
-    Ok(Some(Tensor::from_vec(out, (b, h, 1, dh), k.device())?))
+        out
+    })
 }
 
 /// An additive mask row from a validity list: 0 where valid, -inf elsewhere.
@@ -317,14 +323,11 @@ fn fused_quick_gelu(x: &Tensor) -> Result<Option<Tensor>> {
 /// `f` applied in place to a copy of `x`'s values, as a tensor of `x`'s
 /// shape; `None` unless `x` is f32 on the CPU.
 fn on_cpu_copy(x: &Tensor, f: impl FnOnce(&mut [f32])) -> Result<Option<Tensor>> {
-    let x = x.contiguous()?;
-    let (storage, layout) = x.storage_and_layout();
-    let Some(values) = cpu_f32(&storage, layout) else {
-        return Ok(None);
-    };
-    let mut out = values.to_vec();
-    f(&mut out);
-    Ok(Some(Tensor::from_vec(out, x.shape(), x.device())?))
+    cpu_f32_kernel([x], x.shape(), |[values]| {
+        let mut out = values.to_vec();
+        f(&mut out);
+        out
+    })
 }
 
 #[derive(Debug, Clone)]

@@ -7,7 +7,7 @@
 use candle_core::{Result, Tensor};
 
 use crate::fast_exp::{exp_nonpositive, LANES};
-use crate::nn::cpu_f32;
+use crate::nn::cpu_f32_kernel;
 
 /// One keypoint's expected (x, y) over a frame of `side × side` pixels whose
 /// scores are in `scores`, with pixel centres `centres` along either axis.
@@ -84,34 +84,28 @@ pub fn keypoint_coordinates(
     if c != 3 || h != w || h != centres.len() || weight.dims() != [3, k] {
         return Ok(None);
     }
-    let (pixels, weight, bias) = (
-        pixels.contiguous()?,
-        weight.contiguous()?,
-        bias.contiguous()?,
-    );
-    let (ps, pl) = pixels.storage_and_layout();
-    let (ws, wl) = weight.storage_and_layout();
-    let (bs, bl) = bias.storage_and_layout();
-    let (Some(values), Some(weights), Some(biases)) =
-        (cpu_f32(&ps, pl), cpu_f32(&ws, wl), cpu_f32(&bs, bl))
-    else {
-        return Ok(None);
-    };
-    let n = h * w;
-    let mut scores = vec![0f32; n];
-    let mut out = Vec::with_capacity(b * k * 2);
-    for frame in values.chunks_exact(3 * n) {
-        let (red, rest) = frame.split_at(n);
-        let (green, blue) = rest.split_at(n);
-        for j in 0..k {
-            let (wr, wg, wb, bj) = (weights[j], weights[k + j], weights[2 * k + j], biases[j]);
-            for (((s, r), g), bl) in scores.iter_mut().zip(red).zip(green).zip(blue) {
-                *s = wr * r + wg * g + wb * bl + bj;
+    cpu_f32_kernel(
+        [pixels, weight, bias],
+        (b, k, 2),
+        |[values, weights, biases]| {
+            let n = h * w;
+            let mut scores = vec![0f32; n];
+            let mut out = Vec::with_capacity(b * k * 2);
+            for frame in values.chunks_exact(3 * n) {
+                let (red, rest) = frame.split_at(n);
+                let (green, blue) = rest.split_at(n);
+                for j in 0..k {
+                    let (wr, wg, wb, bj) =
+                        (weights[j], weights[k + j], weights[2 * k + j], biases[j]);
+                    for (((s, r), g), bl) in scores.iter_mut().zip(red).zip(green).zip(blue) {
+                        *s = wr * r + wg * g + wb * bl + bj;
+                    }
+                    out.extend(expected_position(&scores, w, centres));
+                }
             }
-            out.extend(expected_position(&scores, w, centres));
-        }
-    }
-    Ok(Some(Tensor::from_vec(out, (b, k, 2), pixels.device())?))
+            out
+        },
+    )
 }
 
 #[cfg(test)]
@@ -165,16 +159,8 @@ mod tests {
                 keypoint_coordinates(&pixels.narrow(0, 1, 1).unwrap(), &weight, &bias, &centres)
                     .unwrap()
                     .unwrap();
-            assert_eq!(
-                alone.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-                fused
-                    .narrow(0, 1, 1)
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-            );
+            let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(values(&alone), values(&fused.narrow(0, 1, 1).unwrap()));
         }
     }
 
