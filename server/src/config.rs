@@ -35,11 +35,6 @@ pub struct ServerConfig {
     /// nothing else is decoding or when its session's next step needs it.
     #[arg(long, env = "RTH_MOTION_DEFER_MS", default_value_t = 20)]
     pub motion_defer_ms: u64,
-    /// Encode an async step's frame on a second model thread while the step
-    /// waits for its previous step's motion to finish decoding (one frame at
-    /// a time; `false` leaves all model work to the engine's threads).
-    #[arg(long, env = "RTH_ENCODE_AHEAD", default_value_t = true, action = clap::ArgAction::Set)]
-    pub encode_ahead: bool,
     /// Frame jobs that may wait for the model; beyond this requests get
     /// RESOURCE_EXHAUSTED / 429.
     #[arg(long, env = "RTH_QUEUE_CAPACITY", default_value_t = 256)]

@@ -7,7 +7,6 @@
 //! 2. drops jobs whose deadline passed or whose caller has gone, counted,
 //!    before they cost a round (and a gone caller's queries between decode steps),
 //! 3. encodes each new frame once (the shared image state of all its queries),
-//!    unless it comes encoded ahead ([`crate::encode_ahead`]),
 //! 4. prefills all new queries together and joins them to the live decode batch,
 //! 5. runs one decode step for every live query; a job whose first queries
 //!    finish and that has a follow-up (the action query of a motion-first
@@ -37,7 +36,6 @@ use tokio::sync::oneshot;
 
 use crate::admission::{Admission, Admitted};
 use crate::batching::{self, ArrivalGaps};
-use crate::encode_ahead::EncodeAhead;
 use crate::error::ServeError;
 use crate::metrics as m;
 
@@ -54,9 +52,6 @@ pub struct EngineConfig {
     /// Longest a deferred next-step motion waits for step rows to clear.
     pub motion_defer: Duration,
     pub threads: usize,
-    /// Encode an async step's frame on a second model thread while the step
-    /// waits for its previous motion (see [`crate::encode_ahead`]).
-    pub encode_ahead: bool,
 }
 
 /// One query of a frame job.
@@ -92,9 +87,6 @@ pub struct FrameJob {
     /// its session's earlier steps, for its previous step's motion); it
     /// counts against the queue-wait limit.
     pub waited: Duration,
-    /// The frame's image state when it was encoded ahead; the engine then
-    /// does not encode `pixels` again.
-    pub encoded: Option<Arc<ImageState>>,
 }
 
 impl FrameJob {
@@ -112,7 +104,6 @@ impl FrameJob {
             next_motion: None,
             deadline,
             waited: Duration::ZERO,
-            encoded: None,
         }
     }
 
@@ -172,7 +163,6 @@ pub struct Engine {
     ready: Arc<AtomicBool>,
     admission: Arc<Admission>,
     arrivals: Arc<ArrivalGaps>,
-    ahead: Option<EncodeAhead>,
 }
 
 fn overloaded(retry_after: Duration) -> ServeError {
@@ -198,11 +188,6 @@ impl Engine {
             "queue capacity must be at least 1"
         );
         let pool = model_thread_pool(config.threads)?;
-        let ahead = if config.encode_ahead {
-            Some(EncodeAhead::start(policy.clone())?)
-        } else {
-            None
-        };
         let (tx, rx) = mpsc::sync_channel(config.queue_capacity);
         let depth = Arc::new(AtomicUsize::new(0));
         let ready = Arc::new(AtomicBool::new(false));
@@ -241,7 +226,6 @@ impl Engine {
             ready,
             admission,
             arrivals,
-            ahead,
         })
     }
 
@@ -298,16 +282,6 @@ impl Engine {
     /// The refusal of a step that waited past [`Engine::wait_limit`].
     pub fn waited_too_long(&self) -> ServeError {
         overloaded(self.admission.drain_time())
-    }
-
-    /// Starts encoding a frame on the encode-ahead thread, if it is on and
-    /// free; the result goes into [`FrameJob::encoded`].
-    pub fn encode_ahead(
-        &self,
-        pixels: &Tensor,
-        state: &[f32],
-    ) -> Option<oneshot::Receiver<Result<Arc<ImageState>, ServeError>>> {
-        self.ahead.as_ref()?.try_encode(pixels, state)
     }
 
     /// Runs a frame's queries; fails fast with `Overloaded` when it would wait
@@ -575,15 +549,11 @@ impl Worker {
         if frames.is_empty() {
             return;
         }
-        let to_encode = frames.iter().filter(|(j, _, _)| j.encoded.is_none());
-        let pixels: Vec<Tensor> = to_encode
-            .clone()
-            .map(|(j, _, _)| j.pixels.clone())
-            .collect();
-        let states: Vec<Vec<f32>> = to_encode.map(|(j, _, _)| j.state.clone()).collect();
+        let pixels: Vec<Tensor> = frames.iter().map(|(j, _, _)| j.pixels.clone()).collect();
+        let states: Vec<Vec<f32>> = frames.iter().map(|(j, _, _)| j.state.clone()).collect();
         let admitted = Instant::now();
-        let mut encoded = match self.policy.encode_pixels(&pixels, &states) {
-            Ok(images) => images.into_iter(),
+        let images = match self.policy.encode_pixels(&pixels, &states) {
+            Ok(images) => images,
             Err(e) => {
                 for (_, reply, _) in frames {
                     let _ = reply.send(Err(ServeError::Internal(e.to_string())));
@@ -592,11 +562,7 @@ impl Worker {
             }
         };
         let mut new = Vec::with_capacity(frames.len());
-        for (mut job, reply, wait) in frames {
-            let image = match job.encoded.take() {
-                Some(image) => image,
-                None => encoded.next().expect("one image state per frame encoded"),
-            };
+        for ((job, reply, wait), image) in frames.into_iter().zip(images) {
             let id = self.next_id();
             if let Some(motion) = job.next_motion {
                 self.deferred.push_back(DeferredMotion {

@@ -15,7 +15,6 @@ pub mod batching;
 pub mod config;
 pub mod connections;
 pub mod embedded;
-pub mod encode_ahead;
 pub mod engine;
 pub mod error;
 pub mod grpc;
@@ -115,7 +114,6 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             max_queue_wait: Duration::from_millis(config.max_queue_wait_ms),
             motion_defer: Duration::from_millis(config.motion_defer_ms),
             threads: config.threads,
-            encode_ahead: config.encode_ahead,
         },
     )?;
     let auth = Auth::new(config.tokens()?);

@@ -30,7 +30,6 @@ pub const CONNECTIONS_CLOSED: &str = "rth_connections_closed_total";
 pub const ACCEPT_ERRORS: &str = "rth_accept_errors_total";
 pub const MOTION_WAIT: &str = "rth_motion_wait_seconds";
 pub const MOTION_WAITS: &str = "rth_motion_waits_total";
-pub const ENCODED_AHEAD: &str = "rth_encoded_ahead_total";
 
 /// Bounds grow by this factor: a quantile Prometheus interpolates within a
 /// bucket is then off by less than this share of its value.
@@ -78,7 +77,6 @@ fn register_at_zero() {
         DROPPED_EXPIRED,
         DROPPED_CANCELLED,
         REJECTED_OVERLOAD,
-        ENCODED_AHEAD,
     ] {
         metrics::counter!(name).absolute(0);
     }
@@ -121,11 +119,6 @@ fn describe() {
         MOTION_WAITS,
         Unit::Count,
         "Async steps by whether the previous step's motion was ready (ready, waited, failed)"
-    );
-    describe_counter!(
-        ENCODED_AHEAD,
-        Unit::Count,
-        "Async steps whose frame was encoded on the encode-ahead thread while they waited for their previous motion"
     );
     describe_histogram!(
         QUEUE_WAIT,

@@ -8,12 +8,11 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use candle_core::Tensor;
 use rth_models::corrections::{CorrectionKind, CorrectionMeta, CorrectionRecord};
 use rth_models::decoding::QueryKind;
-use rth_models::model::ImageState;
 use rth_models::Policy;
 use serde::Serialize;
 
 use crate::app::AppState;
-use crate::engine::{Engine, FollowUp, FrameJob, NextMotion, QuerySpec};
+use crate::engine::{FollowUp, FrameJob, NextMotion, QuerySpec};
 use crate::error::ServeError;
 use crate::metrics as m;
 use crate::sessions::{correction_view, NamedValue, PendingMotion, Session, SessionEvent};
@@ -87,8 +86,6 @@ struct Rounds<'a> {
     deadline: Instant,
     /// When the step arrived: the time since counts against the queue-wait limit.
     arrived: Instant,
-    /// The frame's image state, when it was encoded ahead of the step's job.
-    encoded: Option<Arc<ImageState>>,
     timings: StepTimings,
 }
 
@@ -114,7 +111,6 @@ impl Rounds<'_> {
         job.waited = self.arrived.elapsed();
         job.follow_up = follow_up;
         job.next_motion = next_motion;
-        job.encoded = self.encoded.take();
         let result = self.app.engine.run(job).await?;
         self.timings.queue_wait_ms += result.queue_wait.as_secs_f64() * 1e3;
         self.timings.model_ms += result.model_time.as_secs_f64() * 1e3;
@@ -268,42 +264,6 @@ async fn previous_motion(
     Ok(motion)
 }
 
-/// [`previous_motion`], and the frame's image state if it was encoded ahead:
-/// while the step waits for a motion still decoding, its frame is encoded on
-/// the encode-ahead thread if that is free.
-async fn previous_motion_encoding_ahead(
-    pending: Option<PendingMotion>,
-    ready: Option<String>,
-    wait: &WaitLimits<'_>,
-    engine: &Engine,
-    (pixels, state): (&Tensor, &[f32]),
-) -> Result<(Option<String>, Option<Arc<ImageState>>), ServeError> {
-    let ahead = match &pending {
-        Some(_) => engine.encode_ahead(pixels, state),
-        None => None,
-    };
-    let motion = previous_motion(pending, ready, wait).await?;
-    let Some(encoding) = ahead else {
-        return Ok((motion, None));
-    };
-    let image = match wait.bound(encoding).await? {
-        Ok(Ok(image)) => {
-            metrics::counter!(m::ENCODED_AHEAD).increment(1);
-            Some(image)
-        }
-        // The engine encodes the frame instead.
-        Ok(Err(e)) => {
-            tracing::warn!("encoding a frame ahead failed: {e}");
-            None
-        }
-        Err(_) => {
-            tracing::warn!("the encode-ahead thread has stopped");
-            None
-        }
-    };
-    Ok((motion, image))
-}
-
 /// How long a step may wait before its model work: until the queue-wait
 /// limit (then it is refused as overloaded, with the engine's drain time as
 /// the retry hint) or its deadline, whichever comes first.
@@ -398,7 +358,6 @@ async fn step_in_session(
         state: &step.state,
         deadline: started + deadline,
         arrived: started,
-        encoded: None,
         timings: StepTimings::default(),
     };
     let task = step.task.as_str();
@@ -420,18 +379,7 @@ async fn step_in_session(
                 let predicted = rounds.text(&out[1])?;
                 (out.swap_remove(0), used.clone(), predicted)
             }
-            None => match {
-                let (motion, encoded) = previous_motion_encoding_ahead(
-                    pending,
-                    previous,
-                    &wait,
-                    &app.engine,
-                    (&step.pixels, &step.state),
-                )
-                .await?;
-                rounds.encoded = encoded;
-                motion
-            } {
+            None => match previous_motion(pending, previous, &wait).await? {
                 Some(used) => {
                     let (action, motion) = rounds.action_first(task, &used).await?;
                     deferred = Some(motion);
@@ -699,67 +647,6 @@ mod tests {
             pending.wanted.load(std::sync::atomic::Ordering::SeqCst),
             "the model thread was asked for it"
         );
-    }
-
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn a_step_waiting_for_its_previous_motion_has_its_frame_encoded_meanwhile_and_one_that_need_not_wait_does_not(
-    ) {
-        let policy = Arc::new(
-            rth_models::load_policy_dir(
-                rth_models::UNTRAINED_CHECKPOINT_DIR.as_ref(),
-                &candle_core::Device::Cpu,
-            )
-            .unwrap(),
-        );
-        let engine = Engine::start(
-            policy.clone(),
-            crate::engine::EngineConfig {
-                max_batch: 8,
-                max_wait: Duration::ZERO,
-                queue_capacity: 4,
-                max_queue_wait: Duration::from_secs(60),
-                motion_defer: Duration::from_millis(20),
-                threads: 1,
-                encode_ahead: true,
-            },
-        )
-        .unwrap();
-        // Its warm-up encodes a frame too.
-        let until = Instant::now() + Duration::from_secs(60);
-        while !engine.is_ready() {
-            assert!(Instant::now() < until, "the engine did not warm up");
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-        let s = policy.config.architecture.image_size;
-        let frame = Tensor::rand(0f32, 1f32, (3, s, s), &candle_core::Device::Cpu).unwrap();
-        let wait = limits(60_000, 60_000, &refused);
-
-        let ready = Some("move arm up".to_string());
-        let before = policy.model.stats();
-        let (motion, image) =
-            previous_motion_encoding_ahead(None, ready, &wait, &engine, (&frame, &[]))
-                .await
-                .unwrap();
-        assert_eq!(motion.as_deref(), Some("move arm up"));
-        assert!(image.is_none());
-        assert_eq!((policy.model.stats() - before).vit_frames, 0);
-
-        let (pending, done) = PendingMotion::new();
-        let decoded_later = tokio::spawn(async move {
-            tokio::time::sleep(Duration::from_millis(50)).await;
-            done.send(Some(Some("move arm down".into()))).unwrap();
-        });
-        let (motion, image) =
-            previous_motion_encoding_ahead(Some(pending), None, &wait, &engine, (&frame, &[]))
-                .await
-                .unwrap();
-        decoded_later.await.unwrap();
-        assert_eq!(motion.as_deref(), Some("move arm down"));
-        assert!(
-            image.is_some(),
-            "the idle encode-ahead thread took the frame"
-        );
-        assert_eq!((policy.model.stats() - before).vit_frames, 1);
     }
 
     #[tokio::test]

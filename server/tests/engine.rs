@@ -68,10 +68,6 @@ fn async_step(policy: &Policy) -> (FrameJob, oneshot::Receiver<Result<Vec<u32>, 
 }
 
 async fn start(max_wait: Duration) -> (Arc<Policy>, Engine) {
-    start_engine(max_wait, true).await
-}
-
-async fn start_engine(max_wait: Duration, encode_ahead: bool) -> (Arc<Policy>, Engine) {
     let policy = Arc::new(
         rth_models::load_policy_dir(rth_models::UNTRAINED_CHECKPOINT_DIR.as_ref(), &Device::Cpu)
             .unwrap(),
@@ -87,7 +83,6 @@ async fn start_engine(max_wait: Duration, encode_ahead: bool) -> (Arc<Policy>, E
             // machine: a deferral that times out would change the batches.
             motion_defer: Duration::from_secs(60),
             threads: 1,
-            encode_ahead,
         },
     )
     .unwrap();
@@ -124,45 +119,6 @@ async fn a_job_whose_caller_has_gone_is_dropped_before_any_model_work() {
         (1, 1),
         "only the job whose caller waited was encoded and prefilled"
     );
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_frame_encoded_ahead_is_not_encoded_again_and_decodes_as_if_the_engine_had_encoded_it() {
-    let (policy, engine) = start(Duration::ZERO).await;
-    let frame = Tensor::rand(0f32, 1f32, pixels(&policy).shape(), &Device::Cpu).unwrap();
-    let step = |encoded| {
-        let mut j = FrameJob::new(
-            frame.clone(),
-            vec![],
-            vec![
-                action_query(&policy, "move arm forward"),
-                motion_query(&policy),
-            ],
-            in_a_minute(),
-        );
-        j.encoded = encoded;
-        j
-    };
-    let in_engine = engine.run(step(None)).await.unwrap();
-    let before = policy.model.stats();
-    let encoding = engine
-        .encode_ahead(&frame, &[])
-        .expect("the thread is free");
-    let image = encoding.await.unwrap().unwrap();
-    let ahead = engine.run(step(Some(image))).await.unwrap();
-    let work = policy.model.stats() - before;
-    assert_eq!(
-        (work.vit_frames, work.prefill_queries),
-        (1, 2),
-        "the frame was encoded once, ahead"
-    );
-    assert_eq!(ahead.tokens, in_engine.tokens);
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn with_encode_ahead_off_no_frame_is_taken_ahead() {
-    let (policy, engine) = start_engine(Duration::ZERO, false).await;
-    assert!(engine.encode_ahead(&pixels(&policy), &[]).is_none());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
