@@ -1,5 +1,5 @@
-//! The model thread's two scheduling rules, as plain functions of what it has
-//! measured, so they can be tested without a model:
+//! The model thread's scheduling rules; the first two are plain functions of
+//! what it has measured, so they can be tested without a model:
 //!
 //! - **Idle wait.** An idle engine that receives a job waits up to
 //!   `--max-wait-ms` for a batch to form only when jobs have lately been
@@ -11,6 +11,15 @@
 //!   joins when no step row is live, when its session's next step is waiting
 //!   for it, or once it has waited `--motion-defer-ms`; always within
 //!   `--max-batch`.
+//! - **Step rows first** (in `engine.rs`). While rows that a step's reply
+//!   waits on are decoding, the engine takes no new frames: a frame's encoding
+//!   costs about as much as a dozen decode steps at small batches, and a frame
+//!   joined mid-decode makes every live row wait through it. Queued frames
+//!   join together once those rows finish (at most one query's length of
+//!   decode steps later; next-step motions do not hold them back). Measured at
+//!   16 robots at 10 Hz: p50 9–10 ms flat and 26–66 ms async, against 80–109
+//!   and 122–131 ms when frames joined between any two decode steps
+//!   (`loadtest/RESULTS.md`).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};

@@ -13,7 +13,10 @@
 //!    step) prefills it over the same image state and joins it at once; a job
 //!    whose queries are all done is answered,
 //!
-//! and pulls newly queued jobs in between decode steps (continuous batching).
+//! and pulls newly queued jobs in between decode steps once the live step
+//! rows (queries whose job's reply waits on them) have finished: encoding a
+//! new frame costs as much as a dozen decode steps, and every live row would
+//! wait through it (see [`crate::batching`], "Step rows first").
 //! An asynchronous step's next-step motion is answered separately: the step's
 //! reply goes out as soon as its action is decoded, and the motion query is
 //! deferred (see [`crate::batching::release`]) and answered on its own channel.
@@ -22,7 +25,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, RecvTimeoutError, TrySendError};
+use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -383,6 +386,11 @@ impl Worker {
         self.live.as_ref().map_or(0, |l| l.len())
     }
 
+    /// Live rows of jobs whose reply waits on them (not next-step motions).
+    fn step_rows_live(&self) -> usize {
+        self.live_rows() - self.motions.len()
+    }
+
     /// Rows the model thread holds: decoding, or deferred until they decode.
     fn held_rows(&self) -> usize {
         self.live_rows() + self.deferred.len()
@@ -460,10 +468,11 @@ impl Worker {
         }
     }
 
-    /// The next jobs to admit: when idle, block for one and wait up to
-    /// `max_wait` for more if arrivals are that close together; when
-    /// decoding (or holding deferred motions), take whatever is queued, up to
-    /// capacity. `None` once every sender is gone and nothing is left.
+    /// The next jobs to admit: when idle, block for one, take whatever else is
+    /// queued and wait up to `max_wait` for more if arrivals are that close
+    /// together; while step rows decode, none; while only next-step motions
+    /// decode or wait, whatever is queued. Always up to capacity. `None` once
+    /// every sender is gone and nothing is left.
     fn gather(&mut self) -> Option<Vec<Job>> {
         let mut jobs = Vec::new();
         let max = self.config.max_batch;
@@ -481,6 +490,17 @@ impl Worker {
             let reason = loop {
                 if rows >= max {
                     break "full";
+                }
+                // Whatever is queued already joins, waiting or not.
+                match self.rx.try_recv() {
+                    Ok(job) => {
+                        self.received(&job);
+                        rows += job.rows();
+                        jobs.push(job);
+                        continue;
+                    }
+                    Err(TryRecvError::Disconnected) => break "idle",
+                    Err(TryRecvError::Empty) => {}
                 }
                 let now = Instant::now();
                 if now >= until {
@@ -501,6 +521,10 @@ impl Worker {
                 }
             };
             metrics::counter!(m::BATCH_DECISIONS, "reason" => reason).increment(1);
+        } else if self.step_rows_live() > 0 {
+            // Step rows first: a new frame's encoding would stall every live
+            // row for as long as a dozen decode steps, so new jobs wait until
+            // the step rows have finished (next-step motions do not hold them).
         } else {
             let mut rows = self.live_rows();
             while rows < max {
@@ -660,7 +684,7 @@ impl Worker {
         let live_rows = self.live_rows();
         let chosen = batching::release(
             &view,
-            live_rows - self.motions.len(),
+            self.step_rows_live(),
             self.config.max_batch.saturating_sub(live_rows),
             self.config.motion_defer,
         );

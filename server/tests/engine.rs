@@ -169,6 +169,39 @@ async fn a_motion_first_step_encodes_its_frame_once() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frame_queued_while_step_rows_decode_waits_for_them_instead_of_joining_mid_decode() {
+    let (policy, engine) = start(Duration::ZERO).await;
+    // A motion-first step: a motion round, then its action, a dozen decode
+    // steps or more in all.
+    let p = policy.clone();
+    let action_for: FollowUp = Box::new(move |tokens| {
+        let motion = p.motion_text(&tokens[0]).unwrap();
+        Ok(vec![action_query(&p, &motion)])
+    });
+    let mut first = job(&policy);
+    first.follow_up = Some(action_for);
+    let before = policy.model.stats();
+    let running = tokio::spawn({
+        let engine = engine.clone();
+        async move { engine.run(first).await }
+    });
+    let until = Instant::now() + Duration::from_secs(60);
+    while (policy.model.stats() - before).decode_steps == 0 {
+        assert!(Instant::now() < until, "the first job never decoded");
+        tokio::task::yield_now().await;
+    }
+    // Queued while the first job's rows decode.
+    let second = engine.run(job(&policy)).await.unwrap();
+    let first = running.await.unwrap().unwrap();
+    assert_eq!(
+        first.batch_sizes,
+        vec![1, 1],
+        "nothing joined the first job's rows"
+    );
+    assert_eq!(second.batch_sizes, vec![1]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_next_motion_comes_after_the_action_over_the_same_encoding() {
     let (policy, engine) = start(Duration::ZERO).await;
     let (step, motion) = async_step(&policy);
