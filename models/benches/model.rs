@@ -15,7 +15,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use rth_models::decoding::{decode_greedy, GreedyBatch, QueryKind};
+use rth_models::decoding::{
+    decode_greedy, verify_motion_drafts, GreedyBatch, MotionDraft, QueryKind,
+};
 use rth_models::threads::{default_threads, model_thread_pool};
 use rth_models::{load_policy_dir, ImageState, Policy, PrefillItem, StepInput, StepMode};
 
@@ -182,6 +184,69 @@ fn async_unshared(policy: &Policy, frames: &[Tensor]) {
     policy.run_queries(&queries).unwrap();
 }
 
+/// A motion query decoded token by token, and the same query's draft (the
+/// phrase it decodes to) checked in one pass, interleaved.
+fn motion_decoding_rows(
+    policy: &Policy,
+    images: &[Arc<ImageState>],
+    prompt: &[u32],
+    threads: usize,
+) -> [Row; 2] {
+    let items: Vec<PrefillItem> = images
+        .iter()
+        .map(|image| PrefillItem { image, prompt })
+        .collect();
+    let prefilled: Vec<Arc<_>> = policy
+        .model
+        .prefill(&items)
+        .unwrap()
+        .into_iter()
+        .map(Arc::new)
+        .collect();
+    let decode = || {
+        let jobs = prefilled
+            .iter()
+            .map(|q| (QueryKind::Motion, q.clone()))
+            .collect();
+        decode_greedy(&policy.model, &policy.constraints, jobs, false).unwrap()
+    };
+    let phrases: Vec<Vec<u32>> = decode().into_iter().map(|f| f.tokens).collect();
+    let drafts: Vec<MotionDraft> = prefilled
+        .iter()
+        .zip(&phrases)
+        .map(|(q, phrase)| MotionDraft {
+            query: q,
+            draft: phrase,
+        })
+        .collect();
+    let [step_by_step, checked] = medians(|| {
+        let stepped = timed(|| {
+            decode();
+        });
+        let checked = timed(|| {
+            let verdicts =
+                verify_motion_drafts(&policy.model, &policy.constraints, &drafts).unwrap();
+            assert!(
+                verdicts.iter().all(Option::is_some),
+                "the decoded phrase passes"
+            );
+        });
+        [stepped, checked]
+    });
+    let row = |what: &str, time| Row {
+        threads,
+        what: what.into(),
+        batch: images.len(),
+        time,
+        flops: None,
+        vs_flat: None,
+    };
+    [
+        row("motion rows: decode to <eos>", step_by_step),
+        row("motion rows: draft check, one pass", checked),
+    ]
+}
+
 fn main() {
     let most = default_threads();
     let thread_counts: Vec<usize> = if most > 1 { vec![1, most] } else { vec![1] };
@@ -266,6 +331,12 @@ fn main() {
                     flops: Some(b as f64 * decode_flops / action_dims as f64),
                     vs_flat: None,
                 });
+                rows.extend(motion_decoding_rows(
+                    &policy,
+                    &images,
+                    &motion_prompt,
+                    threads,
+                ));
             }
             motion_tokens = {
                 let image = policy

@@ -319,6 +319,85 @@ impl<T> GreedyBatch<T> {
     }
 }
 
+/// A motion query and the phrase it is expected to produce: usually the
+/// motion its session used last step, since a language motion lasts many
+/// control steps.
+pub struct MotionDraft<'a> {
+    pub query: &'a PrefilledQuery,
+    pub draft: &'a [u32],
+}
+
+/// Checks each draft in one teacher-forced decoder pass over `[<bos>; draft]`
+/// instead of one decode step per token: a draft is accepted when constrained
+/// greedy decoding over that pass's logits emits exactly the draft and then
+/// ends, which is what step-by-step decoding emits (their logits agree within
+/// float rounding: `teacher_forcing_computes_what_incremental_decoding_computes`).
+/// Returns the accepted phrase per draft, or `None` where decoding must run
+/// step by step. All queries must be motion queries; the draft never changes
+/// a result, only how fast it comes.
+pub fn verify_motion_drafts(
+    model: &RthModel,
+    constraints: &Constraints,
+    drafts: &[MotionDraft<'_>],
+) -> Result<Vec<Option<Vec<u32>>>> {
+    let limit = model.config().max_decode_len;
+    let checked: Vec<usize> = (0..drafts.len())
+        .filter(|&i| {
+            let draft = drafts[i].draft;
+            !draft.is_empty() && draft.len() < limit && !draft.contains(&constraints.eos)
+        })
+        .collect();
+    let mut out: Vec<Option<Vec<u32>>> = vec![None; drafts.len()];
+    let Some(longest) = checked.iter().map(|&i| drafts[i].draft.len()).max() else {
+        return Ok(out);
+    };
+    let positions = longest + 1;
+    let mut inputs = Vec::with_capacity(checked.len() * positions);
+    // The state before each position and the token the draft says comes there.
+    let mut states = Vec::with_capacity(checked.len() * positions);
+    let mut expected = Vec::with_capacity(checked.len() * positions);
+    for &i in &checked {
+        let draft = drafts[i].draft;
+        inputs.push(constraints.bos);
+        inputs.extend_from_slice(draft);
+        inputs.extend(std::iter::repeat_n(constraints.eos, longest - draft.len()));
+        let mut state = RowState::start(QueryKind::Motion);
+        for p in 0..positions {
+            let token = draft.get(p).copied().unwrap_or(constraints.eos);
+            states.push(state);
+            expected.push(if state == RowState::Done {
+                None
+            } else {
+                Some(token)
+            });
+            if state != RowState::Done {
+                state = constraints.advance(state, token);
+            }
+        }
+    }
+    let ids = Tensor::from_vec(inputs, (checked.len(), positions), model.device())?;
+    let queries: Vec<&PrefilledQuery> = checked.iter().map(|&i| drafts[i].query).collect();
+    let logits = model
+        .decode_teacher_forced(&queries, &ids)?
+        .reshape((checked.len() * positions, ()))?;
+    let chosen = constraints.greedy(&logits, &states)?;
+    for (row, &i) in checked.iter().enumerate() {
+        let span = row * positions..(row + 1) * positions;
+        let draft = drafts[i].draft;
+        // Where the draft's own path through the grammar ends: at a leaf
+        // after its last token, or at <eos> right after it.
+        let ends = expected[span.clone()].iter().flatten().count();
+        let agrees = expected[span.clone()]
+            .iter()
+            .zip(&chosen[span])
+            .all(|(e, c)| e.is_none_or(|e| e == *c));
+        if agrees && (ends == draft.len() || ends == draft.len() + 1) {
+            out[i] = Some(draft.to_vec());
+        }
+    }
+    Ok(out)
+}
+
 /// Decodes all queries together to completion; results in input order.
 pub fn decode_greedy(
     model: &RthModel,

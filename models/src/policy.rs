@@ -247,6 +247,17 @@ impl Policy {
         decode_greedy(&self.model, &self.constraints, jobs, false)
     }
 
+    /// A motion query's draft (see [`crate::decoding::verify_motion_drafts`]):
+    /// the tokens of `motion`, or `None` when it is not a phrase the motion
+    /// query could emit (empty, an unknown word, too long).
+    pub fn motion_draft(&self, motion: &str) -> Option<Vec<u32>> {
+        let ids = self.tokenizer.encode(motion).ok()?;
+        let fits = !ids.is_empty()
+            && ids.len() <= self.config.max_motion_tokens
+            && !ids.contains(&self.tokenizer.unk);
+        fits.then_some(ids)
+    }
+
     /// Text of a finished motion query.
     pub fn motion_text(&self, tokens: &[u32]) -> Result<String> {
         self.tokenizer.decode_words(tokens)

@@ -7,7 +7,9 @@
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
-use rth_models::decoding::{decode_greedy, Finished, GreedyBatch, QueryKind};
+use rth_models::decoding::{
+    decode_greedy, verify_motion_drafts, Finished, GreedyBatch, MotionDraft, QueryKind,
+};
 use rth_models::{
     load_policy_dir, ImageState, Policy, PrefillItem, PrefilledQuery, StepInput, StepMode,
 };
@@ -407,5 +409,59 @@ fn rows_dropped_mid_decode_leave_the_others_unchanged() {
         } else {
             assert!(got.is_none(), "query {i} was dropped");
         }
+    }
+}
+
+#[test]
+fn a_motion_draft_is_accepted_exactly_when_it_is_what_greedy_decoding_emits() {
+    let policy = policy();
+    let pixels = frames(&policy, 3);
+    let mut phrases: Vec<Vec<u32>> = policy
+        .labeler
+        .all_phrases()
+        .iter()
+        .map(|p| policy.tokenizer.encode(p).unwrap())
+        .filter(|ids| ids.len() <= policy.config.max_motion_tokens)
+        .collect();
+    phrases.sort();
+    phrases.dedup();
+    let bin = policy.tokenizer.action_base;
+    for job in jobs(&policy).iter().filter(|j| j.kind == QueryKind::Motion) {
+        let greedy = alone(&policy, &pixels, job).tokens;
+        let q = prefill_alone(&policy, &pixels, job);
+        let mut candidates = phrases.clone();
+        candidates.extend([
+            vec![],
+            greedy[..greedy.len() - 1].to_vec(),
+            [greedy.as_slice(), &[greedy[0]]].concat(),
+            [greedy.as_slice(), &[policy.constraints.eos]].concat(),
+            vec![bin; greedy.len()],
+            vec![greedy[0]; policy.config.architecture.max_decode_len],
+        ]);
+        let drafts: Vec<MotionDraft> = candidates
+            .iter()
+            .map(|d| MotionDraft {
+                query: &q,
+                draft: d,
+            })
+            .collect();
+        let verdicts = verify_motion_drafts(&policy.model, &policy.constraints, &drafts).unwrap();
+        let accepted: Vec<&Vec<u32>> = verdicts.iter().flatten().collect();
+        assert_eq!(
+            accepted,
+            vec![&greedy],
+            "of {} drafts only the greedy phrase passes",
+            drafts.len()
+        );
+        let alone_verdict = verify_motion_drafts(
+            &policy.model,
+            &policy.constraints,
+            &[MotionDraft {
+                query: &q,
+                draft: &greedy,
+            }],
+        )
+        .unwrap();
+        assert_eq!(alone_verdict, vec![Some(greedy.clone())]);
     }
 }

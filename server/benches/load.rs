@@ -210,14 +210,36 @@ impl Overhead {
 }
 
 /// `rth_motion_waits_total` by outcome, when the server exports it.
-async fn motion_waits(metrics_url: &str) -> Option<(f64, f64)> {
+/// Two outcomes of a counter labelled by `outcome`, as `/metrics` has them now.
+async fn outcomes(metrics_url: &str, counter: &str, outcomes: [&str; 2]) -> Option<(f64, f64)> {
     let text = reqwest::get(metrics_url).await.ok()?.text().await.ok()?;
     let count = |outcome: &str| {
         text.lines()
-            .find(|l| l.starts_with(&format!("rth_motion_waits_total{{outcome=\"{outcome}\"}}")))
+            .find(|l| l.starts_with(&format!("{counter}{{outcome=\"{outcome}\"}}")))
             .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
     };
-    Some((count("ready")?, count("waited")?))
+    Some((count(outcomes[0])?, count(outcomes[1])?))
+}
+
+/// Async steps whose previous motion was ready, and those that waited for it.
+async fn motion_waits(metrics_url: &str) -> Option<(f64, f64)> {
+    outcomes(metrics_url, "rth_motion_waits_total", ["ready", "waited"]).await
+}
+
+/// Motion drafts accepted and rejected.
+async fn motion_drafts(metrics_url: &str) -> Option<(f64, f64)> {
+    outcomes(
+        metrics_url,
+        "rth_motion_drafts_total",
+        ["accepted", "rejected"],
+    )
+    .await
+}
+
+/// What each counter of a pair added between two readings.
+fn added_between(before: Option<(f64, f64)>, after: Option<(f64, f64)>) -> Option<(f64, f64)> {
+    let (b, a) = (before?, after?);
+    Some((a.0 - b.0, a.1 - b.1))
 }
 
 struct Row {
@@ -230,6 +252,8 @@ struct Row {
     batch: Vec<f64>,
     vs_flat: Vec<f64>,
     motion_ready: Option<f64>,
+    /// Motion drafts accepted and rejected, summed over rounds.
+    drafts: (f64, f64),
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
@@ -311,6 +335,7 @@ async fn main() {
                 batch: vec![],
                 vs_flat: vec![],
                 motion_ready: None,
+                drafts: (0.0, 0.0),
             })
             .collect();
         let mut ready = (0.0, 0.0);
@@ -321,12 +346,18 @@ async fn main() {
                 // One warm-up step per session so async runs in its steady state (t > 0).
                 drive(&client, n, 1, *mode, Arrivals::ClosedLoop, &tag).await;
                 let before = motion_waits(&metrics_url).await;
+                let drafts_before = motion_drafts(&metrics_url).await;
                 let run = drive(&client, n, steps, *mode, arrivals, &tag).await;
-                if let (Some(b), Some(a), "async") =
-                    (before, motion_waits(&metrics_url).await, *name)
-                {
-                    ready.0 += a.0 - b.0;
-                    ready.1 += a.1 - b.1;
+                if let (Some(d), "async") = (
+                    added_between(before, motion_waits(&metrics_url).await),
+                    *name,
+                ) {
+                    ready.0 += d.0;
+                    ready.1 += d.1;
+                }
+                if let Some(d) = added_between(drafts_before, motion_drafts(&metrics_url).await) {
+                    runs[i].drafts.0 += d.0;
+                    runs[i].drafts.1 += d.1;
                 }
                 if *name == "flat" {
                     flat_p50 = run.p50_ms;
@@ -360,11 +391,11 @@ async fn main() {
         cfg.max_batch,
         cfg.max_wait_ms
     );
-    println!("| robots | mode | steps | steps/s | p50 ms | p99 ms | mean batch | p50 vs flat | next motion ready |");
-    println!("|--------|------|------:|--------:|-------:|-------:|-----------:|------------:|------------------:|");
+    println!("| robots | mode | steps | steps/s | p50 ms | p99 ms | mean batch | p50 vs flat | next motion ready | motion drafts accepted |");
+    println!("|--------|------|------:|--------:|-------:|-------:|-----------:|------------:|------------------:|-----------------------:|");
     for r in rows {
         println!(
-            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2}x | {} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2}x | {} | {} |",
             r.label,
             r.mode,
             r.steps,
@@ -375,6 +406,10 @@ async fn main() {
             median(r.vs_flat),
             r.motion_ready
                 .map_or("-".to_string(), |s| format!("{:.1} %", s * 100.0)),
+            match r.drafts {
+                (a, b) if a + b > 0.0 => format!("{:.1} %", 100.0 * a / (a + b)),
+                _ => "-".to_string(),
+            },
         );
     }
     if !overhead.ratio.is_empty() {

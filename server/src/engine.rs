@@ -7,7 +7,10 @@
 //! 2. drops jobs whose deadline passed or whose caller has gone, counted,
 //!    before they cost a round (and a gone caller's queries between decode steps),
 //! 3. encodes each new frame once (the shared image state of all its queries),
-//! 4. prefills all new queries together and joins them to the live decode batch,
+//! 4. prefills all new queries together; a motion query that carries a draft
+//!    (its session's last motion) is checked against it in one decoder pass
+//!    and, if the draft is what it would decode, is done without a decode
+//!    step; the rest join the live decode batch,
 //! 5. runs one decode step for every live query; a job whose first queries
 //!    finish and that has a follow-up (the action query of a motion-first
 //!    step) prefills it over the same image state and joins it at once; a job
@@ -30,8 +33,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
-use rth_models::decoding::{GreedyBatch, QueryKind};
-use rth_models::model::ImageState;
+use rth_models::decoding::{verify_motion_drafts, GreedyBatch, MotionDraft, QueryKind};
+use rth_models::model::{ImageState, PrefilledQuery};
 use rth_models::policy::RankedMotion;
 use rth_models::threads::model_thread_pool;
 use rth_models::{Policy, PrefillItem};
@@ -61,6 +64,10 @@ pub struct EngineConfig {
 pub struct QuerySpec {
     pub kind: QueryKind,
     pub prompt: Vec<u32>,
+    /// A motion query's likely phrase (its session's last motion), checked in
+    /// one decoder pass before the query decodes token by token; it never
+    /// changes the result (see [`rth_models::decoding::verify_motion_drafts`]).
+    pub draft: Option<Vec<u32>>,
 }
 
 /// Builds a job's second queries from the tokens of its first ones.
@@ -70,6 +77,8 @@ pub type FollowUp = Box<dyn FnOnce(&[Vec<u32>]) -> Result<Vec<QuerySpec>, ServeE
 /// answered, over the same image state, and answered on `reply`.
 pub struct NextMotion {
     pub prompt: Vec<u32>,
+    /// As [`QuerySpec::draft`].
+    pub draft: Option<Vec<u32>>,
     /// Set when the session's next step is waiting for this motion.
     pub wanted: Arc<AtomicBool>,
     pub reply: oneshot::Sender<Result<Vec<u32>, ServeError>>,
@@ -368,6 +377,16 @@ struct Worker {
     next_id: u64,
 }
 
+fn answer_next_motion(
+    reply: oneshot::Sender<Result<Vec<u32>, ServeError>>,
+    since: Instant,
+    tokens: Vec<u32>,
+) {
+    metrics::histogram!(m::QUERY_DURATION, "query" => "next_motion")
+        .record(since.elapsed().as_secs_f64());
+    let _ = reply.send(Ok(tokens));
+}
+
 fn query_label(kind: QueryKind) -> &'static str {
     match kind {
         QueryKind::Motion => "motion",
@@ -430,9 +449,9 @@ impl Worker {
             };
             let started = Instant::now();
             let outcome = catch_unwind(AssertUnwindSafe(|| {
-                self.admit(jobs);
-                self.release_deferred();
-                self.decode_once()
+                let admitted = self.admit(jobs);
+                let released = self.release_deferred();
+                admitted + released + self.decode_once()
             }));
             busy += started.elapsed();
             if let Ok(&finished) = outcome.as_ref() {
@@ -544,7 +563,9 @@ impl Worker {
         Some(jobs)
     }
 
-    fn admit(&mut self, jobs: Vec<Job>) {
+    /// Encodes and joins new frame jobs; the number of queries their drafts
+    /// finished at once.
+    fn admit(&mut self, jobs: Vec<Job>) -> usize {
         let now = Instant::now();
         let mut frames = Vec::new();
         for job in jobs {
@@ -571,7 +592,7 @@ impl Worker {
             }
         }
         if frames.is_empty() {
-            return;
+            return 0;
         }
         let pixels: Vec<Tensor> = frames.iter().map(|(j, _, _)| j.pixels.clone()).collect();
         let states: Vec<Vec<f32>> = frames.iter().map(|(j, _, _)| j.state.clone()).collect();
@@ -582,7 +603,7 @@ impl Worker {
                 for (_, reply, _) in frames {
                     let _ = reply.send(Err(ServeError::Internal(e.to_string())));
                 }
-                return;
+                return 0;
             }
         };
         let mut new = Vec::with_capacity(frames.len());
@@ -611,12 +632,13 @@ impl Worker {
             );
             new.push((id, job.queries));
         }
-        self.join_queries(new);
+        self.join_queries(new)
     }
 
     /// Prefills queries of active jobs over their frames' image states, all
-    /// together, and joins them to the live decode batch.
-    fn join_queries(&mut self, new: Vec<(u64, Vec<QuerySpec>)>) {
+    /// together; a motion query whose draft passes is done at once, the rest
+    /// join the live decode batch. Returns the number of queries done at once.
+    fn join_queries(&mut self, new: Vec<(u64, Vec<QuerySpec>)>) -> usize {
         let prefilled = {
             let items: Vec<PrefillItem> = new
                 .iter()
@@ -630,39 +652,104 @@ impl Worker {
                 .collect();
             self.policy.model.prefill(&items)
         };
-        let prefilled = match prefilled {
-            Ok(p) => p,
+        let prefilled: Vec<Arc<PrefilledQuery>> = match prefilled {
+            Ok(p) => p.into_iter().map(Arc::new).collect(),
             Err(e) => {
                 for (id, _) in new {
                     if let Some(job) = self.active.remove(&id) {
                         let _ = job.reply.send(Err(ServeError::Internal(e.to_string())));
                     }
                 }
-                return;
+                return 0;
             }
         };
+        let verdicts = {
+            let drafts: Vec<Option<&[u32]>> = new
+                .iter()
+                .flat_map(|(_, queries)| queries.iter().map(|q| q.draft.as_deref()))
+                .collect();
+            self.check_drafts(&prefilled, &drafts)
+        };
+        let drafted = verdicts.iter().flatten().count() as u32;
         let live = self
             .live
             .get_or_insert_with(|| GreedyBatch::new(&self.policy.model, false));
-        let mut prefilled = prefilled.into_iter();
+        let mut done_at_once = Vec::new();
+        let mut rows = prefilled.into_iter().zip(verdicts);
         for (id, queries) in new {
             let job = self.active.get_mut(&id).expect("active until answered");
             for q in queries {
                 let query = job.tokens.len();
                 job.tokens.push(None);
-                job.batch_sizes.push(0);
                 job.kinds.push(q.kind);
-                let p = prefilled.next().expect("one prefilled query per spec");
-                if let Err(e) = live.join(RowTag { job: id, query }, q.kind, Arc::new(p)) {
-                    tracing::error!("cannot join the decode batch: {e}");
+                let (p, verdict) = rows.next().expect("one prefilled query per spec");
+                let tag = RowTag { job: id, query };
+                match verdict {
+                    Some(tokens) => {
+                        job.batch_sizes.push(drafted);
+                        done_at_once.push((tag, tokens));
+                    }
+                    None => {
+                        job.batch_sizes.push(0);
+                        if let Err(e) = live.join(tag, q.kind, p) {
+                            tracing::error!("cannot join the decode batch: {e}");
+                        }
+                    }
                 }
             }
         }
+        let mut finished = done_at_once.len();
+        let mut follow_ups = Vec::new();
+        for (tag, tokens) in done_at_once {
+            self.query_done(tag, tokens, &mut follow_ups);
+        }
+        if !follow_ups.is_empty() {
+            finished += self.join_queries(follow_ups);
+        }
+        finished
     }
 
-    /// Joins the deferred next-step motions that are due (see
-    /// [`batching::release`]) to the live batch; drops those nobody awaits.
-    fn release_deferred(&mut self) {
+    /// Checks the drafts of freshly prefilled motion queries, all in one
+    /// decoder pass: the accepted phrase per query, `None` where the query
+    /// has no draft, its draft failed, or the check itself failed (the query
+    /// then decodes token by token, as it would have without a draft).
+    fn check_drafts(
+        &self,
+        prefilled: &[Arc<PrefilledQuery>],
+        drafts: &[Option<&[u32]>],
+    ) -> Vec<Option<Vec<u32>>> {
+        let mut verdicts = vec![None; drafts.len()];
+        let with_draft: Vec<usize> = (0..drafts.len()).filter(|&i| drafts[i].is_some()).collect();
+        if with_draft.is_empty() {
+            return verdicts;
+        }
+        let checks: Vec<MotionDraft> = with_draft
+            .iter()
+            .map(|&i| MotionDraft {
+                query: &prefilled[i],
+                draft: drafts[i].expect("filtered above"),
+            })
+            .collect();
+        match verify_motion_drafts(&self.policy.model, &self.policy.constraints, &checks) {
+            Ok(checked) => {
+                for (&i, verdict) in with_draft.iter().zip(checked) {
+                    verdicts[i] = verdict;
+                }
+            }
+            Err(e) => tracing::error!("cannot check motion drafts: {e}"),
+        }
+        let accepted = verdicts.iter().flatten().count();
+        metrics::counter!(m::MOTION_DRAFTS, "outcome" => "accepted").increment(accepted as u64);
+        metrics::counter!(m::MOTION_DRAFTS, "outcome" => "rejected")
+            .increment((with_draft.len() - accepted) as u64);
+        verdicts
+    }
+
+    /// Prefills the deferred next-step motions that are due (see
+    /// [`batching::release`]), answers those whose draft passes and joins the
+    /// rest to the live batch; drops those nobody awaits. Returns the number
+    /// answered at once.
+    fn release_deferred(&mut self) -> usize {
         let before = self.deferred.len();
         self.deferred.retain(|d| !d.motion.reply.is_closed());
         if self.deferred.len() < before {
@@ -670,7 +757,7 @@ impl Worker {
                 .increment((before - self.deferred.len()) as u64);
         }
         if self.deferred.is_empty() {
-            return;
+            return 0;
         }
         let now = Instant::now();
         let view: Vec<batching::Deferred> = self
@@ -689,7 +776,7 @@ impl Worker {
             self.config.motion_defer,
         );
         if chosen.is_empty() {
-            return;
+            return 0;
         }
         let mut taken: Vec<DeferredMotion> = chosen
             .iter()
@@ -707,8 +794,8 @@ impl Worker {
                 .collect();
             self.policy.model.prefill(&items)
         };
-        let prefilled = match prefilled {
-            Ok(p) => p,
+        let prefilled: Vec<Arc<PrefilledQuery>> = match prefilled {
+            Ok(p) => p.into_iter().map(Arc::new).collect(),
             Err(e) => {
                 for d in taken {
                     let _ = d
@@ -716,16 +803,26 @@ impl Worker {
                         .reply
                         .send(Err(ServeError::Internal(e.to_string())));
                 }
-                return;
+                return 0;
             }
         };
-        for (d, p) in taken.into_iter().zip(prefilled) {
+        let verdicts = {
+            let drafts: Vec<Option<&[u32]>> =
+                taken.iter().map(|d| d.motion.draft.as_deref()).collect();
+            self.check_drafts(&prefilled, &drafts)
+        };
+        let mut answered = 0;
+        for ((d, p), verdict) in taken.into_iter().zip(prefilled).zip(verdicts) {
+            if let Some(tokens) = verdict {
+                answered += 1;
+                answer_next_motion(d.motion.reply, d.since, tokens);
+                continue;
+            }
             let id = self.next_id();
             let live = self
                 .live
                 .get_or_insert_with(|| GreedyBatch::new(&self.policy.model, false));
-            if let Err(e) = live.join(RowTag { job: id, query: 0 }, QueryKind::Motion, Arc::new(p))
-            {
+            if let Err(e) = live.join(RowTag { job: id, query: 0 }, QueryKind::Motion, p) {
                 tracing::error!("cannot join the decode batch: {e}");
                 continue;
             }
@@ -737,6 +834,7 @@ impl Worker {
                 },
             );
         }
+        answered
     }
 
     /// Drops the live rows of jobs and next motions whose caller has gone.
@@ -795,57 +893,64 @@ impl Worker {
                 return 0;
             }
         };
-        let count = finished.len();
         // Before any reply: a caller that steps again at once sees the rows gone.
         self.admission.set_live(self.held_rows());
+        let mut count = finished.len();
         let mut follow_ups = Vec::new();
         for f in finished {
-            if let Some(motion) = self.motions.remove(&f.tag.job) {
-                metrics::histogram!(m::QUERY_DURATION, "query" => "next_motion")
-                    .record(motion.since.elapsed().as_secs_f64());
-                let _ = motion.reply.send(Ok(f.tokens));
-                continue;
+            match self.motions.remove(&f.tag.job) {
+                Some(motion) => answer_next_motion(motion.reply, motion.since, f.tokens),
+                None => self.query_done(f.tag, f.tokens, &mut follow_ups),
             }
-            let Some(job) = self.active.get_mut(&f.tag.job) else {
-                continue;
-            };
-            job.tokens[f.tag.query] = Some(f.tokens);
-            if !job.tokens.iter().all(Option::is_some) {
-                continue;
-            }
-            if let Some(follow_up) = job.follow_up.take() {
-                let tokens: Vec<Vec<u32>> = job.tokens.iter().flatten().cloned().collect();
-                match follow_up(&tokens) {
-                    Ok(queries) => {
-                        job.rounds += 1;
-                        follow_ups.push((f.tag.job, queries));
-                        continue;
-                    }
-                    Err(e) => {
-                        let job = self.active.remove(&f.tag.job).expect("present above");
-                        let _ = job.reply.send(Err(e));
-                        continue;
-                    }
-                }
-            }
-            let job = self.active.remove(&f.tag.job).expect("present above");
-            let model_time = job.admitted.elapsed();
-            for &kind in &job.kinds {
-                metrics::histogram!(m::QUERY_DURATION, "query" => query_label(kind))
-                    .record(model_time.as_secs_f64());
-            }
-            let _ = job.reply.send(Ok(FrameResult {
-                tokens: job.tokens.into_iter().flatten().collect(),
-                queue_wait: job.queue_wait,
-                model_time,
-                batch_sizes: job.batch_sizes,
-                rounds: job.rounds,
-            }));
         }
         if !follow_ups.is_empty() {
-            self.join_queries(follow_ups);
+            count += self.join_queries(follow_ups);
         }
         count
+    }
+
+    /// Records a finished query of an active job. Once all of the job's
+    /// queries are done, queues its follow-up queries or answers it.
+    fn query_done(
+        &mut self,
+        tag: RowTag,
+        tokens: Vec<u32>,
+        follow_ups: &mut Vec<(u64, Vec<QuerySpec>)>,
+    ) {
+        let Some(job) = self.active.get_mut(&tag.job) else {
+            return;
+        };
+        job.tokens[tag.query] = Some(tokens);
+        if !job.tokens.iter().all(Option::is_some) {
+            return;
+        }
+        if let Some(follow_up) = job.follow_up.take() {
+            let tokens: Vec<Vec<u32>> = job.tokens.iter().flatten().cloned().collect();
+            match follow_up(&tokens) {
+                Ok(queries) => {
+                    job.rounds += 1;
+                    follow_ups.push((tag.job, queries));
+                }
+                Err(e) => {
+                    let job = self.active.remove(&tag.job).expect("present above");
+                    let _ = job.reply.send(Err(e));
+                }
+            }
+            return;
+        }
+        let job = self.active.remove(&tag.job).expect("present above");
+        let model_time = job.admitted.elapsed();
+        for &kind in &job.kinds {
+            metrics::histogram!(m::QUERY_DURATION, "query" => query_label(kind))
+                .record(model_time.as_secs_f64());
+        }
+        let _ = job.reply.send(Ok(FrameResult {
+            tokens: job.tokens.into_iter().flatten().collect(),
+            queue_wait: job.queue_wait,
+            model_time,
+            batch_sizes: job.batch_sizes,
+            rounds: job.rounds,
+        }));
     }
 
     fn run_beam(&mut self, beam: BeamJob) {

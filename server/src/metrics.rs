@@ -30,6 +30,7 @@ pub const CONNECTIONS_CLOSED: &str = "rth_connections_closed_total";
 pub const ACCEPT_ERRORS: &str = "rth_accept_errors_total";
 pub const MOTION_WAIT: &str = "rth_motion_wait_seconds";
 pub const MOTION_WAITS: &str = "rth_motion_waits_total";
+pub const MOTION_DRAFTS: &str = "rth_motion_drafts_total";
 
 /// Bounds grow by this factor: a quantile Prometheus interpolates within a
 /// bucket is then off by less than this share of its value.
@@ -93,6 +94,9 @@ fn register_at_zero() {
     for outcome in ["ready", "waited", "failed"] {
         metrics::counter!(MOTION_WAITS, "outcome" => outcome).absolute(0);
     }
+    for outcome in ["accepted", "rejected"] {
+        metrics::counter!(MOTION_DRAFTS, "outcome" => outcome).absolute(0);
+    }
     for reason in ["idle", "no_request"] {
         metrics::counter!(CONNECTIONS_CLOSED, "reason" => reason).absolute(0);
     }
@@ -119,6 +123,11 @@ fn describe() {
         MOTION_WAITS,
         Unit::Count,
         "Async steps by whether the previous step's motion was ready (ready, waited, failed)"
+    );
+    describe_counter!(
+        MOTION_DRAFTS,
+        Unit::Count,
+        "Motion queries checked against the session's last motion in one decoder pass, by outcome (accepted: no decode steps; rejected: decoded step by step)"
     );
     describe_histogram!(
         QUEUE_WAIT,

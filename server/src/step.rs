@@ -69,6 +69,7 @@ fn action_query(policy: &Policy, task: &str, motion: &str) -> Result<QuerySpec, 
         prompt: policy
             .action_prompt(task, motion)
             .map_err(|e| ServeError::from_model("task", e))?,
+        draft: None,
     })
 }
 
@@ -119,7 +120,10 @@ impl Rounds<'_> {
         Ok(result.tokens)
     }
 
-    fn motion(&self, task: &str) -> Result<QuerySpec, ServeError> {
+    /// The motion query, with the session's last motion as its draft: a
+    /// language motion usually lasts many steps, and a draft that passes
+    /// saves the query's decode steps.
+    fn motion(&self, task: &str, last: Option<&str>) -> Result<QuerySpec, ServeError> {
         Ok(QuerySpec {
             kind: QueryKind::Motion,
             prompt: self
@@ -127,6 +131,7 @@ impl Rounds<'_> {
                 .policy
                 .motion_prompt(task)
                 .map_err(|e| ServeError::from_model("task", e))?,
+            draft: last.and_then(|m| self.app.policy.motion_draft(m)),
         })
     }
 
@@ -142,6 +147,7 @@ impl Rounds<'_> {
                 .policy
                 .flat_prompt(task)
                 .map_err(|e| ServeError::from_model("task", e))?,
+            draft: None,
         })
     }
 
@@ -149,16 +155,18 @@ impl Rounds<'_> {
         motion_text(&self.app.policy, tokens)
     }
 
-    /// The motion query, and the action query with `correction` or, without
-    /// one, with the decoded motion (a follow-up over the same image state).
+    /// The motion query (drafted from `last`, the session's last predicted
+    /// motion), and the action query with `correction` or, without one, with
+    /// the decoded motion (a follow-up over the same image state).
     async fn motion_then_action(
         &mut self,
         task: &str,
+        last: Option<&str>,
         correction: Option<&str>,
     ) -> Result<(Vec<u32>, String, String), ServeError> {
         if let Some(used) = correction {
             let out = self
-                .run(vec![self.motion(task)?, self.action(task, used)?])
+                .run(vec![self.motion(task, last)?, self.action(task, used)?])
                 .await?;
             return Ok((out[1].clone(), used.to_string(), self.text(&out[0])?));
         }
@@ -169,14 +177,14 @@ impl Rounds<'_> {
             Ok(vec![action_query(&policy, &task_text, &motion)?])
         });
         let mut out = self
-            .run_job(vec![self.motion(task)?], Some(action_for), None)
+            .run_job(vec![self.motion(task, last)?], Some(action_for), None)
             .await?;
         let predicted = self.text(&out[0])?;
         Ok((out.swap_remove(1), predicted.clone(), predicted))
     }
 
-    /// The action query with `used`; the next-step motion is decoded after
-    /// the reply and completes `pending`.
+    /// The action query with `used`; the next-step motion (drafted from
+    /// `used`) is decoded after the reply and completes `pending`.
     async fn action_first(
         &mut self,
         task: &str,
@@ -184,8 +192,10 @@ impl Rounds<'_> {
     ) -> Result<(Vec<u32>, DeferredMotion), ServeError> {
         let (pending, done) = PendingMotion::new();
         let (reply, tokens) = tokio::sync::oneshot::channel();
+        let motion = self.motion(task, Some(used))?;
         let next = NextMotion {
-            prompt: self.motion(task)?.prompt,
+            prompt: motion.prompt,
+            draft: motion.draft,
             wanted: pending.wanted.clone(),
             reply,
         };
@@ -369,12 +379,15 @@ async fn step_in_session(
         }
         Mode::Sync => {
             rounds
-                .motion_then_action(task, correction.as_deref())
+                .motion_then_action(task, last_predicted.as_deref(), correction.as_deref())
                 .await?
         }
         Mode::Async => match &correction {
             Some(used) => {
-                let queries = vec![rounds.action(task, used)?, rounds.motion(task)?];
+                let queries = vec![
+                    rounds.action(task, used)?,
+                    rounds.motion(task, last_predicted.as_deref())?,
+                ];
                 let mut out = rounds.run(queries).await?;
                 let predicted = rounds.text(&out[1])?;
                 (out.swap_remove(0), used.clone(), predicted)
@@ -387,11 +400,18 @@ async fn step_in_session(
                 }
                 // t = 0: no previous motion, so the motion query runs first;
                 // over the same frame it is also the next step's motion.
-                None => rounds.motion_then_action(task, None).await?,
+                None => {
+                    rounds
+                        .motion_then_action(task, last_predicted.as_deref(), None)
+                        .await?
+                }
             },
         },
         Mode::FixedFrequency(period) => {
-            match last_predicted.filter(|_| step_index % period as u64 != 0) {
+            match last_predicted
+                .clone()
+                .filter(|_| step_index % period as u64 != 0)
+            {
                 Some(last) => {
                     let used = correction.clone().unwrap_or(last.clone());
                     let action = rounds
@@ -402,7 +422,7 @@ async fn step_in_session(
                 }
                 None => {
                     rounds
-                        .motion_then_action(task, correction.as_deref())
+                        .motion_then_action(task, last_predicted.as_deref(), correction.as_deref())
                         .await?
                 }
             }

@@ -26,6 +26,7 @@ fn motion_query(policy: &Policy) -> QuerySpec {
     QuerySpec {
         kind: QueryKind::Motion,
         prompt: policy.motion_prompt(TASK).unwrap(),
+        draft: None,
     }
 }
 
@@ -33,6 +34,7 @@ fn action_query(policy: &Policy, motion: &str) -> QuerySpec {
     QuerySpec {
         kind: QueryKind::Action,
         prompt: policy.action_prompt(TASK, motion).unwrap(),
+        draft: None,
     }
 }
 
@@ -61,6 +63,7 @@ fn async_step(policy: &Policy) -> (FrameJob, oneshot::Receiver<Result<Vec<u32>, 
     );
     step.next_motion = Some(NextMotion {
         prompt: motion_query(policy).prompt,
+        draft: None,
         wanted: Arc::new(AtomicBool::new(false)),
         reply,
     });
@@ -228,4 +231,57 @@ async fn the_next_motion_comes_after_the_action_over_the_same_encoding() {
         work.prefill_queries, 2,
         "the two actions' queries only: {work:?}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_motion_draft_that_passes_saves_the_decode_steps_and_one_that_fails_changes_nothing() {
+    let (policy, engine) = start(Duration::ZERO).await;
+    let greedy = engine.run(job(&policy)).await.unwrap().tokens.remove(0);
+    let wrong = policy
+        .motion_draft(if policy.motion_text(&greedy).unwrap() == "stop" {
+            "move arm forward"
+        } else {
+            "stop"
+        })
+        .unwrap();
+    let drafted = |draft: &Vec<u32>| {
+        let mut j = job(&policy);
+        j.queries[0].draft = Some(draft.clone());
+        j
+    };
+
+    let before = policy.model.stats();
+    let passed = engine.run(drafted(&greedy)).await.unwrap();
+    assert_eq!(passed.tokens, vec![greedy.clone()]);
+    assert_eq!(
+        (policy.model.stats() - before).decode_steps,
+        0,
+        "no decode step for a draft that passes"
+    );
+    let before = policy.model.stats();
+    let failed = engine.run(drafted(&wrong)).await.unwrap();
+    assert_eq!(
+        failed.tokens,
+        vec![greedy.clone()],
+        "decoded as without a draft"
+    );
+    assert!((policy.model.stats() - before).decode_steps > 0);
+
+    // A motion-first step whose draft passes goes straight on to its action.
+    let p = policy.clone();
+    let mut sync = drafted(&greedy);
+    sync.follow_up = Some(Box::new(move |tokens| {
+        Ok(vec![action_query(&p, &p.motion_text(&tokens[0]).unwrap())])
+    }));
+    let both = engine.run(sync).await.unwrap();
+    assert_eq!((both.tokens[0].clone(), both.rounds), (greedy.clone(), 2));
+    assert_eq!(both.tokens[1].len(), policy.actions.space().len());
+
+    // A next-step motion's draft, passing or not.
+    for draft in [&greedy, &wrong] {
+        let (mut step, motion) = async_step(&policy);
+        step.next_motion.as_mut().unwrap().draft = Some(draft.clone());
+        engine.run(step).await.unwrap();
+        assert_eq!(motion.await.unwrap().unwrap(), greedy);
+    }
 }
