@@ -23,6 +23,17 @@ pub fn model_thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
         })
 }
 
+/// A pool of one more model thread, for a second model loop beside the
+/// first pool's; leaves `RAYON_NUM_THREADS` as [`model_thread_pool`] set it.
+pub fn side_model_thread(name: &str) -> Result<rayon::ThreadPool> {
+    let name = name.to_string();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(move |_| name.clone())
+        .build()
+        .map_err(|e| ModelError::InvalidConfig(format!("cannot start a model thread: {e}")))
+}
+
 /// The default thread count: all cores.
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())

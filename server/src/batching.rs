@@ -5,7 +5,9 @@
 //!   `--max-wait-ms` for a batch to form only when jobs have lately been
 //!   arriving closer together than that window (the running mean of the gaps
 //!   between submissions); a lone robot's step starts at once.
-//! - **Deferred next motions.** An asynchronous step's next-step motion query
+//! - **Deferred next motions** (with `--next-motion-thread off`; otherwise
+//!   those queries run on a thread of their own, `crate::motion_thread`). An
+//!   asynchronous step's next-step motion query
 //!   is not needed until the session's next step, one control period later,
 //!   so it stays out of the decode batch while action rows are decoding and
 //!   joins when no step row is live, when its session's next step is waiting

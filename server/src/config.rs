@@ -4,7 +4,14 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum NextMotionThread {
+    Auto,
+    On,
+    Off,
+}
 
 #[derive(Debug, Clone, Parser)]
 #[command(name = "rth-server", about = "Serve an RT-H policy over gRPC and HTTP")]
@@ -35,6 +42,12 @@ pub struct ServerConfig {
     /// nothing else is decoding or when its session's next step needs it.
     #[arg(long, env = "RTH_MOTION_DEFER_MS", default_value_t = 20)]
     pub motion_defer_ms: u64,
+    /// Where async steps' next-step motion queries run: `on` a thread of
+    /// their own beside the model threads, `off` on the model thread (deferred
+    /// as `--motion-defer-ms` says), `auto` on their own thread when the
+    /// machine has a core more than `--threads`.
+    #[arg(long, env = "RTH_NEXT_MOTION_THREAD", value_enum, default_value_t = NextMotionThread::Auto)]
+    pub next_motion_thread: NextMotionThread,
     /// Frame jobs that may wait for the model; beyond this requests get
     /// RESOURCE_EXHAUSTED / 429.
     #[arg(long, env = "RTH_QUEUE_CAPACITY", default_value_t = 256)]
@@ -149,6 +162,15 @@ pub struct ServerConfig {
 }
 
 impl ServerConfig {
+    /// Whether next-step motions get a thread of their own, on a machine with `cores`.
+    pub fn next_motion_thread_on(&self, cores: usize) -> bool {
+        match self.next_motion_thread {
+            NextMotionThread::On => true,
+            NextMotionThread::Off => false,
+            NextMotionThread::Auto => cores > self.threads,
+        }
+    }
+
     pub fn default_deadline(&self) -> Duration {
         Duration::from_millis(self.default_deadline_ms)
     }

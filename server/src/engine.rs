@@ -20,9 +20,11 @@
 //! rows (queries whose job's reply waits on them) have finished: encoding a
 //! new frame costs as much as a dozen decode steps, and every live row would
 //! wait through it (see [`crate::batching`], "Step rows first").
-//! An asynchronous step's next-step motion is answered separately: the step's
-//! reply goes out as soon as its action is decoded, and the motion query is
-//! deferred (see [`crate::batching::release`]) and answered on its own channel.
+//! An asynchronous step's next-step motion is answered separately, on its own
+//! channel: the step's reply goes out as soon as its action is decoded. The
+//! motion query goes to the next-motion thread ([`crate::motion_thread`]) as
+//! soon as its frame is encoded, or, with that thread off, is deferred on
+//! this one (see [`crate::batching::release`]).
 //! Every batch formation is counted with its reason.
 
 use std::collections::{HashMap, VecDeque};
@@ -44,6 +46,7 @@ use crate::admission::{Admission, Admitted};
 use crate::batching::{self, ArrivalGaps};
 use crate::error::ServeError;
 use crate::metrics as m;
+use crate::motion_thread::MotionThread;
 
 #[derive(Debug, Clone)]
 pub struct EngineConfig {
@@ -58,6 +61,9 @@ pub struct EngineConfig {
     /// Longest a deferred next-step motion waits for step rows to clear.
     pub motion_defer: Duration,
     pub threads: usize,
+    /// Decode next-step motions on a thread of their own
+    /// ([`crate::motion_thread`]) instead of deferring them on this one.
+    pub next_motion_thread: bool,
 }
 
 /// One query of a frame job.
@@ -119,11 +125,12 @@ impl FrameJob {
         }
     }
 
-    /// Query rows it will cost (a follow-up counted as one).
-    fn rows(&self) -> usize {
+    /// Query rows it will cost the model thread (a follow-up counted as
+    /// one; its next motion too, unless that goes to the next-motion thread).
+    fn rows(&self, motions_elsewhere: bool) -> usize {
         self.queries.len()
             + usize::from(self.follow_up.is_some())
-            + usize::from(self.next_motion.is_some())
+            + usize::from(self.next_motion.is_some() && !motions_elsewhere)
     }
 }
 
@@ -159,9 +166,9 @@ enum Job {
 }
 
 impl Job {
-    fn rows(&self) -> usize {
+    fn rows(&self, motions_elsewhere: bool) -> usize {
         match self {
-            Job::Frame { job, .. } => job.rows(),
+            Job::Frame { job, .. } => job.rows(motions_elsewhere),
             Job::Beam(_) => 0,
         }
     }
@@ -175,6 +182,7 @@ pub struct Engine {
     ready: Arc<AtomicBool>,
     admission: Arc<Admission>,
     arrivals: Arc<ArrivalGaps>,
+    motions_elsewhere: bool,
 }
 
 fn overloaded(retry_after: Duration) -> ServeError {
@@ -205,6 +213,12 @@ impl Engine {
         let ready = Arc::new(AtomicBool::new(false));
         let admission = Arc::new(Admission::new(config.max_queue_wait));
         let arrivals = Arc::new(ArrivalGaps::default());
+        let motion_thread = if config.next_motion_thread {
+            Some(MotionThread::start(policy.clone())?)
+        } else {
+            None
+        };
+        let motions_elsewhere = motion_thread.is_some();
         let mut worker = Worker {
             policy,
             rx,
@@ -216,6 +230,7 @@ impl Engine {
             active: HashMap::new(),
             deferred: VecDeque::new(),
             motions: HashMap::new(),
+            motion_thread,
             next_id: 0,
         };
         let ready_flag = ready.clone();
@@ -238,6 +253,7 @@ impl Engine {
             ready,
             admission,
             arrivals,
+            motions_elsewhere,
         })
     }
 
@@ -249,7 +265,7 @@ impl Engine {
     /// the queue-wait limit, or make a job in flight late, or the queue is
     /// full. A frame job counts as in flight until the returned guard drops.
     fn submit(&self, job: Job) -> Result<Option<Admitted>, ServeError> {
-        let rows = job.rows();
+        let rows = job.rows(self.motions_elsewhere);
         let admitted = match &job {
             Job::Frame { job, .. } => Some(
                 self.admission
@@ -374,10 +390,47 @@ struct Worker {
     active: HashMap<u64, ActiveJob>,
     deferred: VecDeque<DeferredMotion>,
     motions: HashMap<u64, LiveMotion>,
+    motion_thread: Option<MotionThread>,
     next_id: u64,
 }
 
-fn answer_next_motion(
+/// Checks the drafts of freshly prefilled motion queries, all in one
+/// decoder pass: the accepted phrase per query, `None` where the query has no
+/// draft, its draft failed, or the check itself failed (the query then
+/// decodes token by token, as it would have without a draft).
+pub(crate) fn checked_drafts(
+    policy: &Policy,
+    prefilled: &[Arc<PrefilledQuery>],
+    drafts: &[Option<&[u32]>],
+) -> Vec<Option<Vec<u32>>> {
+    let mut verdicts = vec![None; drafts.len()];
+    let with_draft: Vec<usize> = (0..drafts.len()).filter(|&i| drafts[i].is_some()).collect();
+    if with_draft.is_empty() {
+        return verdicts;
+    }
+    let checks: Vec<MotionDraft> = with_draft
+        .iter()
+        .map(|&i| MotionDraft {
+            query: &prefilled[i],
+            draft: drafts[i].expect("filtered above"),
+        })
+        .collect();
+    match verify_motion_drafts(&policy.model, &policy.constraints, &checks) {
+        Ok(checked) => {
+            for (&i, verdict) in with_draft.iter().zip(checked) {
+                verdicts[i] = verdict;
+            }
+        }
+        Err(e) => tracing::error!("cannot check motion drafts: {e}"),
+    }
+    let accepted = verdicts.iter().flatten().count();
+    metrics::counter!(m::MOTION_DRAFTS, "outcome" => "accepted").increment(accepted as u64);
+    metrics::counter!(m::MOTION_DRAFTS, "outcome" => "rejected")
+        .increment((with_draft.len() - accepted) as u64);
+    verdicts
+}
+
+pub(crate) fn answer_next_motion(
     reply: oneshot::Sender<Result<Vec<u32>, ServeError>>,
     since: Instant,
     tokens: Vec<u32>,
@@ -398,7 +451,7 @@ impl Worker {
     fn received(&self, job: &Job) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
-        self.admission.taken(job.rows());
+        self.admission.taken(job.rows(self.motion_thread.is_some()));
     }
 
     fn live_rows(&self) -> usize {
@@ -498,7 +551,7 @@ impl Worker {
         if self.held_rows() == 0 {
             let first = self.rx.recv().ok()?;
             self.received(&first);
-            let mut rows = first.rows();
+            let mut rows = first.rows(self.motion_thread.is_some());
             jobs.push(first);
             let wait = if self.arrivals.worth_waiting(self.config.max_wait) {
                 self.config.max_wait
@@ -514,7 +567,7 @@ impl Worker {
                 match self.rx.try_recv() {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows();
+                        rows += job.rows(self.motion_thread.is_some());
                         jobs.push(job);
                         continue;
                     }
@@ -532,7 +585,7 @@ impl Worker {
                 match self.rx.recv_timeout(until - now) {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows();
+                        rows += job.rows(self.motion_thread.is_some());
                         jobs.push(job);
                     }
                     Err(RecvTimeoutError::Timeout) => break "wait_expired",
@@ -550,7 +603,7 @@ impl Worker {
                 match self.rx.try_recv() {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows();
+                        rows += job.rows(self.motion_thread.is_some());
                         jobs.push(job);
                     }
                     Err(_) => break,
@@ -610,11 +663,17 @@ impl Worker {
         for ((job, reply, wait), image) in frames.into_iter().zip(images) {
             let id = self.next_id();
             if let Some(motion) = job.next_motion {
-                self.deferred.push_back(DeferredMotion {
-                    image: image.clone(),
-                    motion,
-                    since: admitted,
-                });
+                let motion = match &self.motion_thread {
+                    Some(thread) => thread.submit(image.clone(), motion).err(),
+                    None => Some(motion),
+                };
+                if let Some(motion) = motion {
+                    self.deferred.push_back(DeferredMotion {
+                        image: image.clone(),
+                        motion,
+                        since: admitted,
+                    });
+                }
             }
             self.active.insert(
                 id,
@@ -668,7 +727,7 @@ impl Worker {
                 .iter()
                 .flat_map(|(_, queries)| queries.iter().map(|q| q.draft.as_deref()))
                 .collect();
-            self.check_drafts(&prefilled, &drafts)
+            checked_drafts(&self.policy, &prefilled, &drafts)
         };
         let drafted = verdicts.iter().flatten().count() as u32;
         let live = self
@@ -707,42 +766,6 @@ impl Worker {
             finished += self.join_queries(follow_ups);
         }
         finished
-    }
-
-    /// Checks the drafts of freshly prefilled motion queries, all in one
-    /// decoder pass: the accepted phrase per query, `None` where the query
-    /// has no draft, its draft failed, or the check itself failed (the query
-    /// then decodes token by token, as it would have without a draft).
-    fn check_drafts(
-        &self,
-        prefilled: &[Arc<PrefilledQuery>],
-        drafts: &[Option<&[u32]>],
-    ) -> Vec<Option<Vec<u32>>> {
-        let mut verdicts = vec![None; drafts.len()];
-        let with_draft: Vec<usize> = (0..drafts.len()).filter(|&i| drafts[i].is_some()).collect();
-        if with_draft.is_empty() {
-            return verdicts;
-        }
-        let checks: Vec<MotionDraft> = with_draft
-            .iter()
-            .map(|&i| MotionDraft {
-                query: &prefilled[i],
-                draft: drafts[i].expect("filtered above"),
-            })
-            .collect();
-        match verify_motion_drafts(&self.policy.model, &self.policy.constraints, &checks) {
-            Ok(checked) => {
-                for (&i, verdict) in with_draft.iter().zip(checked) {
-                    verdicts[i] = verdict;
-                }
-            }
-            Err(e) => tracing::error!("cannot check motion drafts: {e}"),
-        }
-        let accepted = verdicts.iter().flatten().count();
-        metrics::counter!(m::MOTION_DRAFTS, "outcome" => "accepted").increment(accepted as u64);
-        metrics::counter!(m::MOTION_DRAFTS, "outcome" => "rejected")
-            .increment((with_draft.len() - accepted) as u64);
-        verdicts
     }
 
     /// Prefills the deferred next-step motions that are due (see
@@ -809,7 +832,7 @@ impl Worker {
         let verdicts = {
             let drafts: Vec<Option<&[u32]>> =
                 taken.iter().map(|d| d.motion.draft.as_deref()).collect();
-            self.check_drafts(&prefilled, &drafts)
+            checked_drafts(&self.policy, &prefilled, &drafts)
         };
         let mut answered = 0;
         for ((d, p), verdict) in taken.into_iter().zip(prefilled).zip(verdicts) {

@@ -22,6 +22,7 @@ pub mod grpc_errors;
 pub mod http;
 pub mod http_server;
 pub mod metrics;
+pub mod motion_thread;
 pub mod openpi;
 pub mod recorder;
 pub mod sessions;
@@ -114,6 +115,8 @@ pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
             max_queue_wait: Duration::from_millis(config.max_queue_wait_ms),
             motion_defer: Duration::from_millis(config.motion_defer_ms),
             threads: config.threads,
+            next_motion_thread: config
+                .next_motion_thread_on(rth_models::threads::default_threads()),
         },
     )?;
     let auth = Auth::new(config.tokens()?);

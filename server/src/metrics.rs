@@ -112,7 +112,7 @@ fn describe() {
     describe_histogram!(
         QUERY_DURATION,
         Unit::Seconds,
-        "Model time of a frame's queries, by query kind (motion, action, next_motion: from deferral to decoded)"
+        "Model time of a frame's queries, by query kind (motion, action, next_motion: from its frame's encoding to decoded)"
     );
     describe_histogram!(
         MOTION_WAIT,

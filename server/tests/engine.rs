@@ -71,6 +71,10 @@ fn async_step(policy: &Policy) -> (FrameJob, oneshot::Receiver<Result<Vec<u32>, 
 }
 
 async fn start(max_wait: Duration) -> (Arc<Policy>, Engine) {
+    start_with(max_wait, false).await
+}
+
+async fn start_with(max_wait: Duration, next_motion_thread: bool) -> (Arc<Policy>, Engine) {
     let policy = Arc::new(
         rth_models::load_policy_dir(rth_models::UNTRAINED_CHECKPOINT_DIR.as_ref(), &Device::Cpu)
             .unwrap(),
@@ -86,6 +90,7 @@ async fn start(max_wait: Duration) -> (Arc<Policy>, Engine) {
             // machine: a deferral that times out would change the batches.
             motion_defer: Duration::from_secs(60),
             threads: 1,
+            next_motion_thread,
         },
     )
     .unwrap();
@@ -284,4 +289,37 @@ async fn a_motion_draft_that_passes_saves_the_decode_steps_and_one_that_fails_ch
         engine.run(step).await.unwrap();
         assert_eq!(motion.await.unwrap().unwrap(), greedy);
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn next_motions_on_their_own_thread_decode_as_on_the_model_thread() {
+    let (policy, engine) = start_with(Duration::ZERO, true).await;
+    let greedy = engine.run(job(&policy)).await.unwrap().tokens.remove(0);
+    let wrong = policy.motion_draft("move arm backward").unwrap();
+    for draft in [None, Some(&greedy), Some(&wrong)] {
+        let (mut step, motion) = async_step(&policy);
+        step.next_motion.as_mut().unwrap().draft = draft.cloned();
+        let before = policy.model.stats();
+        let answered = engine.run(step).await.unwrap();
+        assert_eq!(answered.batch_sizes, vec![1], "the action decoded alone");
+        assert_eq!(motion.await.unwrap().unwrap(), greedy, "draft {draft:?}");
+        let work = policy.model.stats() - before;
+        assert_eq!((work.vit_frames, work.prefill_queries), (1, 2));
+    }
+
+    // A next motion nobody waits for any more is never decoded.
+    let (step, gone) = async_step(&policy);
+    drop(gone);
+    let before = policy.model.stats();
+    engine.run(step).await.unwrap();
+    // The motion thread takes motions in order: once a later one is
+    // answered, it is done with the dropped one.
+    let (step, later) = async_step(&policy);
+    engine.run(step).await.unwrap();
+    later.await.unwrap().unwrap();
+    let work = policy.model.stats() - before;
+    assert_eq!(
+        work.prefill_queries, 3,
+        "two actions and the later motion: {work:?}"
+    );
 }
