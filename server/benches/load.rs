@@ -290,7 +290,12 @@ async fn main() {
     let mut scenarios: Vec<(String, usize, usize, Arrivals)> = CLOSED_LOOP
         .iter()
         .map(|&n| {
-            let steps = if n >= 64 { 4 } else { 8 };
+            // One robot's p50 over 8 steps swung by 10 % between runs here.
+            let steps = match n {
+                1 => 40,
+                n if n >= 64 => 4,
+                _ => 8,
+            };
             (format!("{n} closed loop"), n, steps, Arrivals::ClosedLoop)
         })
         .collect();
@@ -298,7 +303,7 @@ async fn main() {
         scenarios.push((
             format!("{n} at 10 Hz"),
             n,
-            10,
+            20,
             Arrivals::Paced(PACED_PERIOD),
         ));
     }
