@@ -19,7 +19,9 @@ use rth_models::decoding::{
     decode_greedy, verify_motion_drafts, GreedyBatch, MotionDraft, QueryKind,
 };
 use rth_models::threads::{default_threads, model_thread_pool};
-use rth_models::{load_policy_dir, ImageState, Policy, PrefillItem, StepInput, StepMode};
+use rth_models::{
+    load_policy_dir, ImageState, Policy, PrefillItem, PrefilledQuery, StepInput, StepMode,
+};
 
 const BATCHES: [usize; 4] = [1, 4, 16, 64];
 const TASK: &str = "pick the red cube";
@@ -184,6 +186,11 @@ fn async_unshared(policy: &Policy, frames: &[Tensor]) {
     policy.run_queries(&queries).unwrap();
 }
 
+fn prefill_all(policy: &Policy, items: &[PrefillItem]) -> Vec<Arc<PrefilledQuery>> {
+    let prefilled = policy.model.prefill(items).unwrap();
+    prefilled.into_iter().map(Arc::new).collect()
+}
+
 /// A motion query decoded token by token, and the same query's draft (the
 /// phrase it decodes to) checked in one pass, interleaved.
 fn motion_decoding_rows(
@@ -196,13 +203,7 @@ fn motion_decoding_rows(
         .iter()
         .map(|image| PrefillItem { image, prompt })
         .collect();
-    let prefilled: Vec<Arc<_>> = policy
-        .model
-        .prefill(&items)
-        .unwrap()
-        .into_iter()
-        .map(Arc::new)
-        .collect();
+    let prefilled = prefill_all(policy, &items);
     let decode = || {
         let jobs = prefilled
             .iter()
@@ -306,13 +307,7 @@ fn main() {
                     flops: Some(b as f64 * arch.prefill_flops(action_prompt.len())),
                     vs_flat: None,
                 });
-                let prefilled: Vec<Arc<_>> = policy
-                    .model
-                    .prefill(&items)
-                    .unwrap()
-                    .into_iter()
-                    .map(Arc::new)
-                    .collect();
+                let prefilled = prefill_all(&policy, &items);
                 let cross = arch.image_tokens() + action_prompt.len();
                 let decode_flops: f64 =
                     (1..=action_dims).map(|c| arch.decode_flops(c, cross)).sum();

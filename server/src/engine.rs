@@ -394,6 +394,33 @@ struct Worker {
     next_id: u64,
 }
 
+/// Each motion query's prefill and, where its draft passed, its motion.
+pub(crate) type CheckedMotions = (Vec<Arc<PrefilledQuery>>, Vec<Option<Vec<u32>>>);
+
+/// Prefills next-step motion queries over their frames' image states, all
+/// together, and checks their drafts.
+pub(crate) fn prefill_next_motions(
+    policy: &Policy,
+    motions: &[(&Arc<ImageState>, &NextMotion)],
+) -> rth_models::Result<CheckedMotions> {
+    let items: Vec<PrefillItem> = motions
+        .iter()
+        .map(|(image, motion)| PrefillItem {
+            image,
+            prompt: &motion.prompt,
+        })
+        .collect();
+    let prefilled: Vec<Arc<PrefilledQuery>> = policy
+        .model
+        .prefill(&items)?
+        .into_iter()
+        .map(Arc::new)
+        .collect();
+    let drafts: Vec<Option<&[u32]>> = motions.iter().map(|(_, m)| m.draft.as_deref()).collect();
+    let verdicts = checked_drafts(policy, &prefilled, &drafts);
+    Ok((prefilled, verdicts))
+}
+
 /// Checks the drafts of freshly prefilled motion queries, all in one
 /// decoder pass: the accepted phrase per query, `None` where the query has no
 /// draft, its draft failed, or the check itself failed (the query then
@@ -807,18 +834,10 @@ impl Worker {
             .filter_map(|&i| self.deferred.remove(i))
             .collect();
         taken.reverse();
-        let prefilled = {
-            let items: Vec<PrefillItem> = taken
-                .iter()
-                .map(|d| PrefillItem {
-                    image: &d.image,
-                    prompt: &d.motion.prompt,
-                })
-                .collect();
-            self.policy.model.prefill(&items)
-        };
-        let prefilled: Vec<Arc<PrefilledQuery>> = match prefilled {
-            Ok(p) => p.into_iter().map(Arc::new).collect(),
+        let motions: Vec<(&Arc<ImageState>, &NextMotion)> =
+            taken.iter().map(|d| (&d.image, &d.motion)).collect();
+        let (prefilled, verdicts) = match prefill_next_motions(&self.policy, &motions) {
+            Ok(done) => done,
             Err(e) => {
                 for d in taken {
                     let _ = d
@@ -828,11 +847,6 @@ impl Worker {
                 }
                 return 0;
             }
-        };
-        let verdicts = {
-            let drafts: Vec<Option<&[u32]>> =
-                taken.iter().map(|d| d.motion.draft.as_deref()).collect();
-            checked_drafts(&self.policy, &prefilled, &drafts)
         };
         let mut answered = 0;
         for ((d, p), verdict) in taken.into_iter().zip(prefilled).zip(verdicts) {

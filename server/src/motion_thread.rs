@@ -10,11 +10,11 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use rth_models::decoding::{decode_greedy, QueryKind};
-use rth_models::model::{ImageState, PrefilledQuery};
+use rth_models::model::ImageState;
 use rth_models::threads::side_model_thread;
-use rth_models::{Policy, PrefillItem};
+use rth_models::Policy;
 
-use crate::engine::{answer_next_motion, checked_drafts, NextMotion};
+use crate::engine::{answer_next_motion, prefill_next_motions, NextMotion};
 use crate::error::ServeError;
 use crate::metrics as m;
 
@@ -85,21 +85,9 @@ fn serve(policy: &Policy, rx: &mpsc::Receiver<Queued>) {
 
 /// Every query's motion tokens, in order.
 fn decode(policy: &Policy, batch: &[Queued]) -> rth_models::Result<Vec<Vec<u32>>> {
-    let items: Vec<PrefillItem> = batch
-        .iter()
-        .map(|q| PrefillItem {
-            image: &q.image,
-            prompt: &q.motion.prompt,
-        })
-        .collect();
-    let prefilled: Vec<Arc<PrefilledQuery>> = policy
-        .model
-        .prefill(&items)?
-        .into_iter()
-        .map(Arc::new)
-        .collect();
-    let drafts: Vec<Option<&[u32]>> = batch.iter().map(|q| q.motion.draft.as_deref()).collect();
-    let mut tokens = checked_drafts(policy, &prefilled, &drafts);
+    let motions: Vec<(&Arc<ImageState>, &NextMotion)> =
+        batch.iter().map(|q| (&q.image, &q.motion)).collect();
+    let (prefilled, mut tokens) = prefill_next_motions(policy, &motions)?;
     let rest: Vec<usize> = (0..batch.len()).filter(|&i| tokens[i].is_none()).collect();
     if !rest.is_empty() {
         let queries = rest
