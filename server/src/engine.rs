@@ -478,7 +478,12 @@ impl Worker {
     fn received(&self, job: &Job) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
-        self.admission.taken(job.rows(self.motion_thread.is_some()));
+        self.admission.taken(job.rows(self.motions_elsewhere()));
+    }
+
+    /// Whether next-step motions go to the next-motion thread, not this one.
+    fn motions_elsewhere(&self) -> bool {
+        self.motion_thread.is_some()
     }
 
     fn live_rows(&self) -> usize {
@@ -578,7 +583,7 @@ impl Worker {
         if self.held_rows() == 0 {
             let first = self.rx.recv().ok()?;
             self.received(&first);
-            let mut rows = first.rows(self.motion_thread.is_some());
+            let mut rows = first.rows(self.motions_elsewhere());
             jobs.push(first);
             let wait = if self.arrivals.worth_waiting(self.config.max_wait) {
                 self.config.max_wait
@@ -594,7 +599,7 @@ impl Worker {
                 match self.rx.try_recv() {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows(self.motion_thread.is_some());
+                        rows += job.rows(self.motions_elsewhere());
                         jobs.push(job);
                         continue;
                     }
@@ -612,7 +617,7 @@ impl Worker {
                 match self.rx.recv_timeout(until - now) {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows(self.motion_thread.is_some());
+                        rows += job.rows(self.motions_elsewhere());
                         jobs.push(job);
                     }
                     Err(RecvTimeoutError::Timeout) => break "wait_expired",
@@ -630,7 +635,7 @@ impl Worker {
                 match self.rx.try_recv() {
                     Ok(job) => {
                         self.received(&job);
-                        rows += job.rows(self.motion_thread.is_some());
+                        rows += job.rows(self.motions_elsewhere());
                         jobs.push(job);
                     }
                     Err(_) => break,
