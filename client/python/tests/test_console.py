@@ -90,8 +90,10 @@ def test_a_hotkey_correction_reaches_the_next_step_and_p_returns_control(server,
     try:
         term.wait_for("waiting for the session's first step")  # subscribed: the snapshot came
         first = server.step(frame, TASK, session_id="py-console", episode_id="c0", state=HOME_STATE)
-        screen = term.wait_for(f"step: {first.step_index}")
-        assert "checkpoint rth-tabletop (trained)" in screen and f"predicted motion: {first.predicted_motion}" in screen
+        term.wait_for(f"step: {first.step_index}")
+        # A redraw can arrive in more than one read: wait for its motion line too.
+        screen = term.wait_for(f"predicted motion: {first.predicted_motion}")
+        assert "checkpoint rth-tabletop (trained)" in screen and f"step: {first.step_index}" in screen
 
         term.send(LEFT_ARROW)
         term.wait_for("CORRECTING 'move arm left'")
