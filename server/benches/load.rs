@@ -143,8 +143,13 @@ struct Overhead {
     handling: Vec<f64>,
     queue: Vec<f64>,
     server_model: Vec<f64>,
-    /// A `GetModel` call's round trip: the gRPC floor of any call.
+    /// A `GetModel` call's round trip right after the model-alone step (8 ms
+    /// in which the server's threads slept, as they do during a step): the
+    /// gRPC floor of any call, wake-ups included.
     empty_call: Vec<f64>,
+    /// The same call right after another one, with every thread still awake:
+    /// what is left without the wake-ups.
+    empty_call_back_to_back: Vec<f64>,
     /// Decoding the frame into model input, timed on its own.
     frame_decoding: Vec<f64>,
 }
@@ -176,11 +181,13 @@ impl Overhead {
                 .push(timings.total_ms - timings.queue_wait_ms - timings.model_ms);
             self.queue.push(timings.queue_wait_ms);
             self.server_model.push(timings.model_ms);
-            let t = Instant::now();
-            c.get_model(pb::GetModelRequest {})
-                .await
-                .expect("get model");
-            self.empty_call.push(t.elapsed().as_secs_f64() * 1e3);
+            for calls in [&mut self.empty_call, &mut self.empty_call_back_to_back] {
+                let t = Instant::now();
+                c.get_model(pb::GetModelRequest {})
+                    .await
+                    .expect("get model");
+                calls.push(t.elapsed().as_secs_f64() * 1e3);
+            }
             let t = Instant::now();
             policy
                 .frame_pixels(rth_models::Frame::Encoded(common::FRAME))
@@ -198,13 +205,14 @@ impl Overhead {
             median(self.ratio),
         );
         println!(
-            "  server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms (frame decoding alone {:.3}), gRPC and transport {:.3} ms (an empty GetModel call {:.3}); medians",
+            "  server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms (frame decoding alone {:.3}), gRPC and transport {:.3} ms (an empty GetModel call {:.3}, {:.3} right after another); medians",
             median(self.server_model),
             median(self.queue),
             median(self.handling),
             median(self.frame_decoding),
             median(self.transport),
             median(self.empty_call),
+            median(self.empty_call_back_to_back),
         );
     }
 }
