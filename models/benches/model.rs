@@ -5,20 +5,22 @@
 //! querying mode: flat (action query only), sync (motion round, then action
 //! round), async (both queries over one shared image state, in one batch; and
 //! action first, the next-step motions after, as the server runs it when not
-//! saturated), async without sharing the image state, and async served one
+//! saturated; and the motions on a thread of their own beside the actions,
+//! as the server runs them with `--next-motion-thread`, where a core is
+//! spare), async without sharing the image state, and async served one
 //! robot at a time; the modes interleaved round-robin (each round runs every
 //! mode once; medians over rounds). Prints one table with medians, per-item
 //! times, achieved GFLOP/s (matmul FLOPs counted from the architecture) and
 //! each step's ratio to flat.
 
-use std::sync::Arc;
+use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use rth_models::decoding::{
     decode_greedy, verify_motion_drafts, GreedyBatch, MotionDraft, QueryKind,
 };
-use rth_models::threads::{default_threads, model_thread_pool};
+use rth_models::threads::{default_threads, model_thread_pool, side_model_thread};
 use rth_models::{
     load_policy_dir, ImageState, Policy, PrefillItem, PrefilledQuery, StepInput, StepMode,
 };
@@ -126,12 +128,6 @@ fn async_step_latency(policy: &Policy, frames: &[Tensor], action_first: bool) ->
         .unwrap();
     let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let motion = policy.motion_prompt(TASK).unwrap();
-    fn over<'a>(images: &'a [Arc<ImageState>], prompt: &'a [u32]) -> Vec<PrefillItem<'a>> {
-        images
-            .iter()
-            .map(|image| PrefillItem { image, prompt })
-            .collect()
-    }
     let n = frames.len();
     if action_first {
         let ready = decode_all(
@@ -157,6 +153,67 @@ fn async_step_latency(policy: &Policy, frames: &[Tensor], action_first: bool) ->
         .flat_map(|&k| std::iter::repeat_n(k, n))
         .collect();
     let ready = decode_all(policy, &items, &kinds, start);
+    [ready, start.elapsed()]
+}
+
+/// One prompt over each image state.
+fn over<'a>(images: &'a [Arc<ImageState>], prompt: &'a [u32]) -> Vec<PrefillItem<'a>> {
+    images
+        .iter()
+        .map(|image| PrefillItem { image, prompt })
+        .collect()
+}
+
+/// A thread of its own for next-step motion queries, as the server's
+/// `--next-motion-thread` runs them beside the model thread: it prefills and
+/// decodes the motion queries over the image states it is sent, then says so.
+struct MotionBeside {
+    tx: mpsc::Sender<(Vec<Arc<ImageState>>, mpsc::Sender<()>)>,
+}
+
+impl MotionBeside {
+    fn start(policy: Arc<Policy>) -> Self {
+        let pool = side_model_thread("bench-next-motion").unwrap();
+        let (tx, rx) = mpsc::channel::<(Vec<Arc<ImageState>>, mpsc::Sender<()>)>();
+        std::thread::spawn(move || {
+            pool.install(move || {
+                let prompt = policy.motion_prompt(TASK).unwrap();
+                for (images, done) in rx {
+                    let kinds = vec![QueryKind::Motion; images.len()];
+                    decode_all(&policy, &over(&images, &prompt), &kinds, Instant::now());
+                    let _ = done.send(());
+                }
+            })
+        });
+        Self { tx }
+    }
+
+    /// Decodes the motions over `images`; the receiver hears when they are done.
+    fn submit(&self, images: Vec<Arc<ImageState>>) -> mpsc::Receiver<()> {
+        let (done, finished) = mpsc::channel();
+        self.tx.send((images, done)).unwrap();
+        finished
+    }
+}
+
+/// An async step as the server runs it with a next-motion thread: the frames
+/// encoded, their motion queries sent to `beside`, the actions decoded here
+/// meanwhile. Returns the time until every action is ready and until the
+/// motions are done too.
+fn async_step_motion_beside(
+    policy: &Policy,
+    frames: &[Tensor],
+    beside: &MotionBeside,
+) -> [Duration; 2] {
+    let start = Instant::now();
+    let images = policy
+        .encode_pixels(frames, &policy.zero_states(frames.len()))
+        .unwrap();
+    let motions_done = beside.submit(images.clone());
+    let action = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
+    let kinds = vec![QueryKind::Action; frames.len()];
+    let ready = decode_all(policy, &over(&images, &action), &kinds, start);
+    motions_done.recv().unwrap();
     [ready, start.elapsed()]
 }
 
@@ -251,8 +308,9 @@ fn motion_decoding_rows(
 fn main() {
     let most = default_threads();
     let thread_counts: Vec<usize> = if most > 1 { vec![1, most] } else { vec![1] };
-    let policy =
-        load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap();
+    let policy = Arc::new(
+        load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap(),
+    );
     let arch = policy.config.architecture.clone();
     let motion_prompt = policy.motion_prompt(TASK).unwrap();
     let action_prompt = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
@@ -265,6 +323,8 @@ fn main() {
     let mut motion_tokens = 0;
     for &threads in &thread_counts {
         let pool = model_thread_pool(threads).unwrap();
+        // As the server's `--next-motion-thread auto`: only with a core to spare.
+        let beside = (threads < most).then(|| MotionBeside::start(policy.clone()));
         pool.install(|| {
             for &b in BATCHES.iter().filter(|_| only.as_deref() != Some("steps")) {
                 let frames = pixels(&policy, b);
@@ -345,7 +405,7 @@ fn main() {
                 let frames = pixels(&policy, n);
                 // Interleaved round-robin: every round runs each mode once, so
                 // no ratio is taken across a drift of the machine's speed.
-                let [flat, sync, ready, total, first_ready, first_total, unshared, serial] =
+                let [flat, sync, ready, total, first_ready, first_total, unshared, serial, beside_ready, beside_total] =
                     medians(|| {
                         let flat = timed(|| step(&policy, &frames, StepMode::Flat));
                         let sync = timed(|| step(&policy, &frames, StepMode::Sync));
@@ -357,6 +417,10 @@ fn main() {
                                 step(&policy, std::slice::from_ref(f), StepMode::Async);
                             }
                         });
+                        let [beside_ready, beside_total] = match &beside {
+                            Some(b) => async_step_motion_beside(&policy, &frames, b),
+                            None => [Duration::ZERO; 2],
+                        };
                         [
                             flat,
                             sync,
@@ -366,6 +430,8 @@ fn main() {
                             first_total,
                             unshared,
                             serial,
+                            beside_ready,
+                            beside_total,
                         ]
                     });
                 for (what, time) in [
@@ -377,7 +443,12 @@ fn main() {
                     ("step: async action first, motion", first_total),
                     ("step: async, image not shared", unshared),
                     ("step: async, one robot at a time", serial),
-                ] {
+                    ("step: async, motion beside, action", beside_ready),
+                    ("step: async, motion beside, motion", beside_total),
+                ]
+                .into_iter()
+                .filter(|(what, _)| beside.is_some() || !what.contains("beside"))
+                {
                     rows.push(Row {
                         threads,
                         what: what.into(),

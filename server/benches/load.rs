@@ -12,8 +12,8 @@
 //! arrived (from `rth_motion_waits_total`, where the server has it).
 //! At one closed-loop robot each round also alternates flat steps over gRPC
 //! with flat steps on the model alone (same checkpoint, frame, state and
-//! thread count) for the end-to-end over model-only ratio, and splits the
-//! server's part of a step by the timings in its replies.
+//! thread count) for the end-to-end over model-only ratio, and with async
+//! steps, and splits the server's part of both by the timings in its replies.
 //! Arguments pick scenarios by label: `cargo bench -p rth-server --bench load -- 10hz 1closed`;
 //! `RTH_MODEL_THREADS` and `RTH_MAX_BATCH` set the engine as they do the server's.
 
@@ -131,18 +131,51 @@ fn model_only_flat_step(policy: &Policy, pool: &rayon::ThreadPool, pixels: &Tens
     })
 }
 
-/// Where one robot's flat step spends its time beyond the model, milliseconds per step.
+/// Where one robot's steps of one mode spend their time, by the timings in
+/// the server's replies, milliseconds per step.
 #[derive(Default)]
-struct Overhead {
+struct ServerSplit {
     client: Vec<f64>,
-    model_alone: Vec<f64>,
-    ratio: Vec<f64>,
     /// Client latency minus the server's own total: gRPC, HTTP/2 and the network stack.
     transport: Vec<f64>,
     /// The server's total minus queue wait and model time: validation, frame decoding, replies.
     handling: Vec<f64>,
     queue: Vec<f64>,
-    server_model: Vec<f64>,
+    model: Vec<f64>,
+}
+
+impl ServerSplit {
+    /// One step of `mode` over gRPC; its client-measured milliseconds.
+    async fn step(
+        &mut self,
+        client: &mut PolicyClient<tonic::transport::Channel>,
+        session: &str,
+        mode: pb::QueryingMode,
+    ) -> f64 {
+        let req = common::step_request(session, "", mode);
+        let t = Instant::now();
+        let reply = client.step(req).await.expect("step").into_inner();
+        let client_ms = t.elapsed().as_secs_f64() * 1e3;
+        let timings = reply.timings.unwrap_or_default();
+        self.client.push(client_ms);
+        self.transport.push(client_ms - timings.total_ms);
+        self.handling
+            .push(timings.total_ms - timings.queue_wait_ms - timings.model_ms);
+        self.queue.push(timings.queue_wait_ms);
+        self.model.push(timings.model_ms);
+        client_ms
+    }
+}
+
+/// Where one robot's step spends its time beyond the model, and what an async
+/// step adds to a flat one, milliseconds per step.
+#[derive(Default)]
+struct Overhead {
+    flat: ServerSplit,
+    asynchronous: ServerSplit,
+    model_alone: Vec<f64>,
+    ratio: Vec<f64>,
+    async_over_flat: Vec<f64>,
     /// A `GetModel` call's round trip right after the model-alone step (8 ms
     /// in which the server's threads slept, as they do during a step): the
     /// gRPC floor of any call, wake-ups included.
@@ -155,8 +188,9 @@ struct Overhead {
 }
 
 impl Overhead {
-    /// `pairs` alternating steps, one over gRPC and one on the model alone on the
-    /// same frame and state, so each ratio is taken within the same moment.
+    /// `pairs` rounds of a flat step over gRPC, the same step on the model
+    /// alone (same frame and state) and an async step over gRPC, so each
+    /// ratio is taken within the same moment.
     async fn measure(
         &mut self,
         client: &PolicyClient<tonic::transport::Channel>,
@@ -167,20 +201,13 @@ impl Overhead {
     ) {
         let mut c = client.clone();
         for _ in 0..pairs {
-            let req = common::step_request("overhead", "", pb::QueryingMode::Flat);
-            let t = Instant::now();
-            let reply = c.step(req).await.expect("step").into_inner();
-            let client_ms = t.elapsed().as_secs_f64() * 1e3;
-            let timings = reply.timings.unwrap_or_default();
+            let flat_ms = self
+                .flat
+                .step(&mut c, "overhead", pb::QueryingMode::Flat)
+                .await;
             let alone = model_only_flat_step(policy, pool, pixels);
-            self.client.push(client_ms);
             self.model_alone.push(alone);
-            self.ratio.push(client_ms / alone);
-            self.transport.push(client_ms - timings.total_ms);
-            self.handling
-                .push(timings.total_ms - timings.queue_wait_ms - timings.model_ms);
-            self.queue.push(timings.queue_wait_ms);
-            self.server_model.push(timings.model_ms);
+            self.ratio.push(flat_ms / alone);
             for calls in [&mut self.empty_call, &mut self.empty_call_back_to_back] {
                 let t = Instant::now();
                 c.get_model(pb::GetModelRequest {})
@@ -193,26 +220,41 @@ impl Overhead {
                 .frame_pixels(rth_models::Frame::Encoded(common::FRAME))
                 .unwrap();
             self.frame_decoding.push(t.elapsed().as_secs_f64() * 1e3);
+            let async_ms = self
+                .asynchronous
+                .step(&mut c, "overhead-async", pb::QueryingMode::Async)
+                .await;
+            self.async_over_flat.push(async_ms / flat_ms);
         }
     }
 
     fn print(self) {
+        let (flat, asynchronous) = (self.flat, self.asynchronous);
         println!(
             "1 robot, flat, {} alternating pairs: server p50 {:.2} ms over gRPC, model alone {:.2} ms; end-to-end / model-only {:.2} (median of pair ratios)",
             self.ratio.len(),
-            median(self.client),
+            median(flat.client),
             median(self.model_alone),
             median(self.ratio),
         );
         println!(
             "  server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms (frame decoding alone {:.3}), gRPC and transport {:.3} ms (an empty GetModel call {:.3}, {:.3} right after another); medians",
-            median(self.server_model),
-            median(self.queue),
-            median(self.handling),
+            median(flat.model),
+            median(flat.queue),
+            median(flat.handling),
             median(self.frame_decoding),
-            median(self.transport),
+            median(flat.transport),
             median(self.empty_call),
             median(self.empty_call_back_to_back),
+        );
+        println!(
+            "1 robot, async steps in the same rounds: p50 {:.2} ms, {:.2}x flat (median of pair ratios); server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms, gRPC and transport {:.3} ms; medians",
+            median(asynchronous.client),
+            median(self.async_over_flat),
+            median(asynchronous.model),
+            median(asynchronous.queue),
+            median(asynchronous.handling),
+            median(asynchronous.transport),
         );
     }
 }
