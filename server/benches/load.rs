@@ -172,7 +172,11 @@ impl ServerSplit {
 #[derive(Default)]
 struct Overhead {
     flat: ServerSplit,
+    /// Async steps, each beside a flat step of its own (not the one paired
+    /// with the model alone, so that the end-to-end pairs run as they did
+    /// before async steps were split).
     asynchronous: ServerSplit,
+    flat_beside_async: ServerSplit,
     model_alone: Vec<f64>,
     ratio: Vec<f64>,
     async_over_flat: Vec<f64>,
@@ -188,9 +192,9 @@ struct Overhead {
 }
 
 impl Overhead {
-    /// `pairs` rounds of a flat step over gRPC, the same step on the model
-    /// alone (same frame and state) and an async step over gRPC, so each
-    /// ratio is taken within the same moment.
+    /// `pairs` rounds of a flat step over gRPC and the same step on the model
+    /// alone (same frame and state), then an async step and a flat step over
+    /// gRPC, so each ratio is taken within the same moment.
     async fn measure(
         &mut self,
         client: &PolicyClient<tonic::transport::Channel>,
@@ -224,6 +228,10 @@ impl Overhead {
                 .asynchronous
                 .step(&mut c, "overhead-async", pb::QueryingMode::Async)
                 .await;
+            let flat_ms = self
+                .flat_beside_async
+                .step(&mut c, "overhead-beside-async", pb::QueryingMode::Flat)
+                .await;
             self.async_over_flat.push(async_ms / flat_ms);
         }
     }
@@ -248,13 +256,16 @@ impl Overhead {
             median(self.empty_call_back_to_back),
         );
         println!(
-            "1 robot, async steps in the same rounds: p50 {:.2} ms, {:.2}x flat (median of pair ratios); server's model time {:.2} ms, queue wait {:.3} ms, validation/decoding/reply {:.3} ms, gRPC and transport {:.3} ms; medians",
+            "1 robot, async and flat steps in the same rounds: p50 {:.2} against {:.2} ms, {:.2}x flat (median of pair ratios); server's model time {:.2} against {:.2} ms, validation/decoding/reply {:.3} against {:.3} ms, gRPC and transport {:.3} against {:.3} ms; medians",
             median(asynchronous.client),
+            median(self.flat_beside_async.client),
             median(self.async_over_flat),
             median(asynchronous.model),
-            median(asynchronous.queue),
+            median(self.flat_beside_async.model),
             median(asynchronous.handling),
+            median(self.flat_beside_async.handling),
             median(asynchronous.transport),
+            median(self.flat_beside_async.transport),
         );
     }
 }
