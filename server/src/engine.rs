@@ -475,10 +475,27 @@ fn query_label(kind: QueryKind) -> &'static str {
 }
 
 impl Worker {
-    fn received(&self, job: &Job) {
+    /// Takes `job` off the queue into `jobs`, counting its rows.
+    fn take(&self, job: Job, jobs: &mut Vec<Job>, rows: &mut usize) {
         let d = self.depth.fetch_sub(1, Ordering::SeqCst) - 1;
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
-        self.admission.taken(job.rows(self.motions_elsewhere()));
+        let job_rows = job.rows(self.motions_elsewhere());
+        self.admission.taken(job_rows);
+        *rows += job_rows;
+        jobs.push(job);
+    }
+
+    /// Takes what is queued, without waiting, until `rows` reaches
+    /// `--max-batch`; false once every sender is gone.
+    fn take_queued(&self, jobs: &mut Vec<Job>, rows: &mut usize) -> bool {
+        while *rows < self.config.max_batch {
+            match self.rx.try_recv() {
+                Ok(job) => self.take(job, jobs, rows),
+                Err(TryRecvError::Empty) => return true,
+                Err(TryRecvError::Disconnected) => return false,
+            }
+        }
+        true
     }
 
     /// Whether next-step motions go to the next-motion thread, not this one.
@@ -582,9 +599,8 @@ impl Worker {
         let max = self.config.max_batch;
         if self.held_rows() == 0 {
             let first = self.rx.recv().ok()?;
-            self.received(&first);
-            let mut rows = first.rows(self.motions_elsewhere());
-            jobs.push(first);
+            let mut rows = 0;
+            self.take(first, &mut jobs, &mut rows);
             let wait = if self.arrivals.worth_waiting(self.config.max_wait) {
                 self.config.max_wait
             } else {
@@ -592,19 +608,12 @@ impl Worker {
             };
             let until = Instant::now() + wait;
             let reason = loop {
+                // Whatever is queued already joins, waiting or not.
+                if !self.take_queued(&mut jobs, &mut rows) {
+                    break "idle";
+                }
                 if rows >= max {
                     break "full";
-                }
-                // Whatever is queued already joins, waiting or not.
-                match self.rx.try_recv() {
-                    Ok(job) => {
-                        self.received(&job);
-                        rows += job.rows(self.motions_elsewhere());
-                        jobs.push(job);
-                        continue;
-                    }
-                    Err(TryRecvError::Disconnected) => break "idle",
-                    Err(TryRecvError::Empty) => {}
                 }
                 let now = Instant::now();
                 if now >= until {
@@ -615,11 +624,7 @@ impl Worker {
                     };
                 }
                 match self.rx.recv_timeout(until - now) {
-                    Ok(job) => {
-                        self.received(&job);
-                        rows += job.rows(self.motions_elsewhere());
-                        jobs.push(job);
-                    }
+                    Ok(job) => self.take(job, &mut jobs, &mut rows),
                     Err(RecvTimeoutError::Timeout) => break "wait_expired",
                     Err(RecvTimeoutError::Disconnected) => break "idle",
                 }
@@ -631,16 +636,7 @@ impl Worker {
             // the step rows have finished (next-step motions do not hold them).
         } else {
             let mut rows = self.live_rows();
-            while rows < max {
-                match self.rx.try_recv() {
-                    Ok(job) => {
-                        self.received(&job);
-                        rows += job.rows(self.motions_elsewhere());
-                        jobs.push(job);
-                    }
-                    Err(_) => break,
-                }
-            }
+            self.take_queued(&mut jobs, &mut rows);
             if !jobs.is_empty() {
                 metrics::counter!(m::BATCH_DECISIONS, "reason" => "joined").increment(1);
             }
