@@ -9,7 +9,8 @@
 //! once, and the table gives medians over rounds (steps/s, client-side
 //! p50/p99) with each mode's p50 over flat's taken within a round. Async rows
 //! also give the share of steps whose previous motion was ready when the step
-//! arrived (from `rth_motion_waits_total`, where the server has it).
+//! arrived (from `rth_motion_waits_total`, where the server has it) and how long
+//! the others waited for it, on average (from `rth_motion_wait_seconds`).
 //! At one closed-loop robot each round also alternates flat steps over gRPC
 //! with flat steps on the model alone (same checkpoint, frame, state and
 //! thread count) for the end-to-end over model-only ratio, and with async
@@ -287,6 +288,15 @@ async fn motion_waits(metrics_url: &str) -> Option<(f64, f64)> {
     outcomes(metrics_url, "rth_motion_waits_total", ["ready", "waited"]).await
 }
 
+/// Seconds that async steps have waited for their previous motion, summed
+/// (`rth_motion_wait_seconds`, where a step that found it ready adds 0).
+async fn motion_wait_seconds(metrics_url: &str) -> Option<f64> {
+    let text = reqwest::get(metrics_url).await.ok()?.text().await.ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("rth_motion_wait_seconds_sum "))
+        .and_then(|v| v.trim().parse().ok())
+}
+
 /// Motion drafts accepted and rejected.
 async fn motion_drafts(metrics_url: &str) -> Option<(f64, f64)> {
     outcomes(
@@ -313,6 +323,8 @@ struct Row {
     batch: Vec<f64>,
     vs_flat: Vec<f64>,
     motion_ready: Option<f64>,
+    /// Mean milliseconds a step waited for its previous motion, over the steps that waited.
+    motion_wait_ms: Option<f64>,
     /// Motion drafts accepted and rejected, summed over rounds.
     drafts: (f64, f64),
 }
@@ -401,10 +413,12 @@ async fn main() {
                 batch: vec![],
                 vs_flat: vec![],
                 motion_ready: None,
+                motion_wait_ms: None,
                 drafts: (0.0, 0.0),
             })
             .collect();
         let mut ready = (0.0, 0.0);
+        let mut waited_s = 0.0;
         for round in 0..ROUNDS {
             let mut flat_p50 = f64::NAN;
             for (i, (name, mode)) in MODES.iter().enumerate() {
@@ -412,6 +426,7 @@ async fn main() {
                 // One warm-up step per session so async runs in its steady state (t > 0).
                 drive(&client, n, 1, *mode, Arrivals::ClosedLoop, &tag).await;
                 let before = motion_waits(&metrics_url).await;
+                let wait_before = motion_wait_seconds(&metrics_url).await;
                 let drafts_before = motion_drafts(&metrics_url).await;
                 let run = drive(&client, n, steps, *mode, arrivals, &tag).await;
                 if let (Some(d), "async") = (
@@ -420,6 +435,11 @@ async fn main() {
                 ) {
                     ready.0 += d.0;
                     ready.1 += d.1;
+                    if let (Some(b), Some(a)) =
+                        (wait_before, motion_wait_seconds(&metrics_url).await)
+                    {
+                        waited_s += a - b;
+                    }
                 }
                 if let Some(d) = added_between(drafts_before, motion_drafts(&metrics_url).await) {
                     runs[i].drafts.0 += d.0;
@@ -444,6 +464,9 @@ async fn main() {
         }
         if ready.0 + ready.1 > 0.0 {
             runs[1].motion_ready = Some(ready.0 / (ready.0 + ready.1));
+        }
+        if ready.1 > 0.0 {
+            runs[1].motion_wait_ms = Some(waited_s / ready.1 * 1e3);
         }
         rows.extend(runs);
     }
@@ -470,8 +493,11 @@ async fn main() {
             median(r.p99),
             median(r.batch),
             median(r.vs_flat),
-            r.motion_ready
-                .map_or("-".to_string(), |s| format!("{:.1} %", s * 100.0)),
+            match (r.motion_ready, r.motion_wait_ms) {
+                (Some(s), Some(w)) => format!("{:.1} % (the rest waited {w:.2} ms)", s * 100.0),
+                (Some(s), None) => format!("{:.1} %", s * 100.0),
+                _ => "-".to_string(),
+            },
             match r.drafts {
                 (a, b) if a + b > 0.0 => format!("{:.1} %", 100.0 * a / (a + b)),
                 _ => "-".to_string(),
