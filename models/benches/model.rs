@@ -256,11 +256,7 @@ fn motion_decoding_rows(
     prompt: &[u32],
     threads: usize,
 ) -> [Row; 2] {
-    let items: Vec<PrefillItem> = images
-        .iter()
-        .map(|image| PrefillItem { image, prompt })
-        .collect();
-    let prefilled = prefill_all(policy, &items);
+    let prefilled = prefill_all(policy, &over(images, prompt));
     let decode = || {
         let jobs = prefilled
             .iter()

@@ -174,15 +174,16 @@ impl ServerSplit {
 struct Overhead {
     flat: ServerSplit,
     /// Async steps, each beside a flat step of its own (not the one paired
-    /// with the model alone, so that the end-to-end pairs run as they did
-    /// before async steps were split).
+    /// with the model alone, so that they do not change what runs just
+    /// before an end-to-end pair).
     asynchronous: ServerSplit,
     flat_beside_async: ServerSplit,
     model_alone: Vec<f64>,
     ratio: Vec<f64>,
     async_over_flat: Vec<f64>,
-    /// A `GetModel` call's round trip right after the model-alone step (8 ms
-    /// in which the server's threads slept, as they do during a step): the
+    /// A `GetModel` call's round trip right after the model-alone step (a
+    /// step's length in which the server's threads slept, as they do during
+    /// every step): the
     /// gRPC floor of any call, wake-ups included.
     empty_call: Vec<f64>,
     /// The same call right after another one, with every thread still awake:
