@@ -112,6 +112,10 @@ fn server_config(files: &TlsFiles, alpn: &[&[u8]]) -> Result<Arc<rustls::ServerC
         .map_err(|e| file_error("--tls-key", &files.key, e))?;
     let mut config = builder.with_single_cert(certs, key)?;
     config.alpn_protocols = alpn.iter().map(|p| p.to_vec()).collect();
+    // No TLS 1.3 session tickets, so no resumption: a ticket that reaches a
+    // Python client (openpi-client's websockets) while one thread reads the
+    // socket and another writes its first request races inside OpenSSL.
+    config.send_tls13_tickets = 0;
     Ok(Arc::new(config))
 }
 

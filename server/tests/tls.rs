@@ -3,6 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
+use rustls::pki_types::pem::PemObject;
+
 use rth_proto::v1 as pb;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
 
@@ -184,6 +186,64 @@ async fn with_a_client_ca_only_clients_with_its_certificates_get_in() {
             .is_err(),
         "no client certificate, no HTTP"
     );
+    t.server.shutdown().await;
+}
+
+/// Opens a TLS connection to `addr` with `config`, reads a whole `/healthz`
+/// reply over it (so anything the server sent after its handshake has been
+/// processed), and says whether the handshake resumed an earlier session.
+async fn handshake_kind(
+    addr: std::net::SocketAddr,
+    config: std::sync::Arc<rustls::ClientConfig>,
+) -> rustls::HandshakeKind {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let name = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let mut tls = tokio_rustls::TlsConnector::from(config)
+        .connect(name, tcp)
+        .await
+        .unwrap();
+    tls.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    let mut reply = Vec::new();
+    // The server closes without close_notify; what was read is enough.
+    let _ = tls.read_to_end(&mut reply).await;
+    assert!(reply.starts_with(b"HTTP/1.1 200"), "{reply:?}");
+    tls.get_ref().1.handshake_kind().unwrap()
+}
+
+// Python clients such as openpi-client's (websockets' sync client) read a TLS
+// socket on one thread while another writes to it; OpenSSL is not safe for
+// that when the reading thread is handling post-handshake messages, and
+// TLS 1.3 session tickets sent just as the client writes its first request
+// made one handshake in a few hundred time out or corrupt the client's heap.
+// The server therefore sends no tickets, and no connection resumes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_sends_no_session_tickets_so_nothing_resumes() {
+    let pki = Pki::new();
+    let t = pki.server(false).await;
+    let mut roots = rustls::RootCertStore::empty();
+    let ca = rustls::pki_types::CertificateDer::pem_slice_iter(pki.ca.as_bytes())
+        .next()
+        .unwrap()
+        .unwrap();
+    roots.add(ca).unwrap();
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let config = std::sync::Arc::new(
+        rustls::ClientConfig::builder_with_provider(provider)
+            .with_safe_default_protocol_versions()
+            .unwrap()
+            .with_root_certificates(roots)
+            .with_no_client_auth(),
+    );
+    for _ in 0..2 {
+        assert_eq!(
+            handshake_kind(t.server.http_addr, config.clone()).await,
+            rustls::HandshakeKind::Full
+        );
+    }
     t.server.shutdown().await;
 }
 
