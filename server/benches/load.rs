@@ -183,8 +183,7 @@ struct Overhead {
     async_over_flat: Vec<f64>,
     /// A `GetModel` call's round trip right after the model-alone step (a
     /// step's length in which the server's threads slept, as they do during
-    /// every step): the
-    /// gRPC floor of any call, wake-ups included.
+    /// every step): the gRPC floor of any call, wake-ups included.
     empty_call: Vec<f64>,
     /// The same call right after another one, with every thread still awake:
     /// what is left without the wake-ups.
