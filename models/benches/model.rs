@@ -67,7 +67,7 @@ fn ms(d: Duration) -> f64 {
 }
 
 fn pixels(policy: &Policy, n: usize) -> Vec<Tensor> {
-    let s = policy.config.architecture.image_size;
+    let s = policy.config.image_size;
     (0..n)
         .map(|_| Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu).unwrap())
         .collect()
@@ -307,7 +307,12 @@ fn main() {
     let policy = Arc::new(
         load_policy_dir(rth_models::DEFAULT_CHECKPOINT_DIR.as_ref(), &Device::Cpu).unwrap(),
     );
-    let arch = policy.config.architecture.clone();
+    let arch = policy
+        .model
+        .tabletop()
+        .expect("the bench runs the tabletop model")
+        .config()
+        .clone();
     let motion_prompt = policy.motion_prompt(TASK).unwrap();
     let action_prompt = policy.action_prompt(TASK, PREVIOUS_MOTION).unwrap();
     let action_dims = policy.actions.space().len();

@@ -14,10 +14,10 @@ use rand::{rngs::StdRng, Rng, SeedableRng};
 use crate::action::ActionSpace;
 use crate::config::{ArchConfig, CheckpointConfig, ImageNormalization};
 use crate::error::{ModelError, Result};
-use crate::model::RthModel;
 use crate::motion::LabelerConfig;
 use crate::nn::Kernels;
 use crate::policy::Policy;
+use crate::tabletop::model::RthModel;
 use crate::vocab::{build_tokenizer_json, PolicyTokenizer};
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -113,8 +113,56 @@ pub fn load_policy(files: &CheckpointFiles, device: &Device) -> Result<Policy> {
     load_with_kernels(files, device, Kernels::Fused)
 }
 
+/// Loads any checkpoint directory in f32: the family is read from its `config.json`.
 pub fn load_policy_dir(dir: &Path, device: &Device) -> Result<Policy> {
-    load_policy(&CheckpointFiles::read_dir(dir)?, device)
+    load_policy_dir_as(dir, DType::F32, device)
+}
+
+/// Which model family a checkpoint directory holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    Tabletop,
+    PaliGemma,
+}
+
+pub fn checkpoint_family(dir: &Path) -> Result<Family> {
+    let path = dir.join(CONFIG_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(if dir.is_dir() {
+                ModelError::MissingFile {
+                    path: dir.to_path_buf(),
+                    file: CONFIG_FILE,
+                }
+            } else {
+                ModelError::Checkpoint(format!("{} is not a checkpoint directory", dir.display()))
+            })
+        }
+        Err(source) => return Err(ModelError::Io { path, source }),
+    };
+    let hf_model_type = serde_json::from_str::<serde_json::Value>(&text)
+        .ok()
+        .is_some_and(|v| v.get("model_type").is_some());
+    if hf_model_type {
+        // A Hugging Face config: its parser names a model_type rth does not serve.
+        crate::paligemma::config::PaliGemmaConfig::from_json(&text)?;
+        return Ok(Family::PaliGemma);
+    }
+    Ok(Family::Tabletop)
+}
+
+/// Loads any checkpoint directory with its weights in `dtype` (the tabletop
+/// model runs in f32 only).
+pub fn load_policy_dir_as(dir: &Path, dtype: DType, device: &Device) -> Result<Policy> {
+    match checkpoint_family(dir)? {
+        Family::PaliGemma => crate::paligemma::checkpoint::load_policy(dir, dtype, device),
+        Family::Tabletop if dtype != DType::F32 => Err(ModelError::InvalidConfig(format!(
+            "dtype {} is for PaliGemma checkpoints; the tabletop model runs in f32",
+            crate::backend::dtype_name(dtype)
+        ))),
+        Family::Tabletop => load_policy(&CheckpointFiles::read_dir(dir)?, device),
+    }
 }
 
 /// Loads a checkpoint with the chosen kernels (`Differentiable` for training).
@@ -169,7 +217,9 @@ pub fn load_with_kernels(
                 .join(", ")
         )));
     }
-    Policy::new(config, tokenizer, model)
+    let parameters = tracked.tensors.values().map(|t| t.elem_count()).sum();
+    drop(used);
+    Policy::new(config, tokenizer, model, parameters)
 }
 
 fn first_line(s: &str) -> &str {

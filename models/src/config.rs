@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::ActionSpace;
 use crate::error::{ModelError, Result};
+use crate::image_input::Resample;
 use crate::motion::{LabelerConfig, MotionLabeler};
 use crate::nn::Activation;
 use crate::prompts::PromptTemplates;
@@ -329,6 +330,52 @@ impl CheckpointConfig {
 
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("config serializes")
+    }
+}
+
+/// What serving and the querying modes need of any checkpoint, whatever its
+/// model family: the tabletop `config.json` or PaliGemma's `rth.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PolicyConfig {
+    pub name: String,
+    /// False for random weights: their outputs mean nothing.
+    pub trained: bool,
+    pub training: String,
+    /// Square input size in pixels after resizing.
+    pub image_size: usize,
+    pub image: ImageNormalization,
+    pub resample: Resample,
+    pub action_space: ActionSpace,
+    pub labeler: LabelerConfig,
+    pub prompts: PromptTemplates,
+    pub max_motion_tokens: usize,
+    /// Longest prompt in tokens, framing tokens included.
+    pub max_prompt_len: usize,
+    /// Names of the robot state values the model reads (empty: pixels only).
+    pub state_names: Vec<String>,
+    pub vocab_size: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub training_run: Option<TrainingRun>,
+}
+
+impl From<&CheckpointConfig> for PolicyConfig {
+    fn from(c: &CheckpointConfig) -> Self {
+        Self {
+            name: c.name.clone(),
+            trained: c.trained,
+            training: c.training.clone(),
+            image_size: c.architecture.image_size,
+            image: c.image.clone(),
+            resample: Resample::Bilinear,
+            action_space: c.action_space.clone(),
+            labeler: c.labeler.clone(),
+            prompts: c.prompts.clone(),
+            max_motion_tokens: c.max_motion_tokens,
+            max_prompt_len: c.architecture.max_prompt_len,
+            state_names: c.state_names.clone(),
+            vocab_size: c.architecture.vocab_size,
+            training_run: c.training_run.clone(),
+        }
     }
 }
 

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use candle_core::{Tensor, D};
 
+use crate::backend::{Backend, DecodeBatch, PrefilledQuery};
 use crate::error::{ModelError, Result};
-use crate::model::{DecodeBatch, PrefilledQuery, RthModel};
 use crate::motion::MotionLabeler;
 use crate::vocab::PolicyTokenizer;
 
@@ -99,8 +99,8 @@ impl Constraints {
         max_motion_tokens: usize,
     ) -> Result<Self> {
         let mut action_mask = vec![f32::NEG_INFINITY; vocab_size];
-        for bin in 0..tokenizer.bins {
-            let id = (tokenizer.action_base + bin) as usize;
+        for &id in tokenizer.action_ids() {
+            let id = id as usize;
             if id >= vocab_size {
                 return Err(ModelError::Tokenizer(format!(
                     "action token id {id} is outside the model's vocabulary of {vocab_size}"
@@ -113,7 +113,7 @@ impl Constraints {
             let ids = tokenizer.encode(&phrase)?;
             if ids
                 .iter()
-                .any(|&t| t as usize >= vocab_size || t == tokenizer.unk)
+                .any(|&t| t as usize >= vocab_size || Some(t) == tokenizer.unk)
             {
                 return Err(ModelError::Tokenizer(format!(
                     "motion {phrase:?} does not tokenize within the vocabulary"
@@ -220,7 +220,7 @@ pub struct GreedyBatch<T> {
 }
 
 impl<T> GreedyBatch<T> {
-    pub fn new(model: &RthModel, keep_logits: bool) -> Self {
+    pub fn new(model: &Backend, keep_logits: bool) -> Self {
         Self {
             batch: model.new_batch(),
             rows: vec![],
@@ -266,11 +266,7 @@ impl<T> GreedyBatch<T> {
     }
 
     /// One decode step for all live rows; returns the rows that finished.
-    pub fn step(
-        &mut self,
-        model: &RthModel,
-        constraints: &Constraints,
-    ) -> Result<Vec<Finished<T>>> {
+    pub fn step(&mut self, model: &Backend, constraints: &Constraints) -> Result<Vec<Finished<T>>> {
         if self.rows.is_empty() {
             return Ok(vec![]);
         }
@@ -336,11 +332,11 @@ pub struct MotionDraft<'a> {
 /// step by step. All queries must be motion queries; the draft never changes
 /// a result, only how fast it comes.
 pub fn verify_motion_drafts(
-    model: &RthModel,
+    model: &Backend,
     constraints: &Constraints,
     drafts: &[MotionDraft<'_>],
 ) -> Result<Vec<Option<Vec<u32>>>> {
-    let limit = model.config().max_decode_len;
+    let limit = model.max_decode_len();
     let checked: Vec<usize> = (0..drafts.len())
         .filter(|&i| {
             let draft = drafts[i].draft;
@@ -400,7 +396,7 @@ pub fn verify_motion_drafts(
 
 /// Decodes all queries together to completion; results in input order.
 pub fn decode_greedy(
-    model: &RthModel,
+    model: &Backend,
     constraints: &Constraints,
     queries: Vec<(QueryKind, Arc<PrefilledQuery>)>,
     keep_logits: bool,
@@ -433,7 +429,7 @@ pub struct Hypothesis {
 /// Beam search over a motion query; returns up to `top_k` distinct finished
 /// hypotheses, best first, scored by summed log-probability.
 pub fn beam_search_motions(
-    model: &RthModel,
+    model: &Backend,
     constraints: &Constraints,
     query: Arc<PrefilledQuery>,
     beam_width: usize,

@@ -12,9 +12,9 @@ use candle_core::Device;
 use rand::{rngs::StdRng, SeedableRng};
 use serde::Serialize;
 
+use crate::backend::ImageState;
 use crate::decoding::QueryKind;
 use crate::error::Result;
-use crate::model::ImageState;
 use crate::motion::{LanguageMotion, MotionComponent};
 use crate::policy::Policy;
 use crate::training::examples::{Augmentation, Examples};

@@ -126,11 +126,41 @@ pub fn decode_frame(frame: Frame<'_>) -> Result<RgbImage> {
     }
 }
 
-/// Resizes to `size`×`size` and normalizes channel-first: `(p/255 - mean) / std`.
+/// The image filter used to resize frames to the model's size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Resample {
+    Nearest,
+    Bilinear,
+    Bicubic,
+}
+
+impl Resample {
+    fn filter(self) -> FilterType {
+        match self {
+            Resample::Nearest => FilterType::Nearest,
+            Resample::Bilinear => FilterType::Triangle,
+            Resample::Bicubic => FilterType::CatmullRom,
+        }
+    }
+}
+
+/// Resizes to `size`×`size` (bilinear) and normalizes channel-first: `(p/255 - mean) / std`.
 pub fn frame_to_tensor(
     frame: Frame<'_>,
     size: usize,
     norm: &ImageNormalization,
+    device: &Device,
+) -> Result<Tensor> {
+    frame_to_tensor_resampled(frame, size, norm, Resample::Bilinear, device)
+}
+
+/// [`frame_to_tensor`] with the resize filter of the checkpoint's choice.
+pub fn frame_to_tensor_resampled(
+    frame: Frame<'_>,
+    size: usize,
+    norm: &ImageNormalization,
+    resample: Resample,
     device: &Device,
 ) -> Result<Tensor> {
     let img = decode_frame(frame)?;
@@ -138,7 +168,7 @@ pub fn frame_to_tensor(
     let img = if img.width() == side && img.height() == side {
         img
     } else {
-        image::imageops::resize(&img, side, side, FilterType::Triangle)
+        image::imageops::resize(&img, side, side, resample.filter())
     };
     let plane = size * size;
     let mut chw = vec![0f32; 3 * plane];

@@ -3,11 +3,12 @@
 //! - [`action`]: the action space and the 256-bin [`ActionTokenizer`].
 //! - [`motion`]: language motions — the automated [`MotionLabeler`] and the phrase parser.
 //! - [`prompts`]: the motion and action query prompts.
-//! - [`model`]: ViT + encoder-decoder on candle, split into `encode_images`
-//!   (a shared [`ImageState`] per frame), `prefill` and `decode_step` so a
-//!   scheduler can batch queries across robots.
+//! - [`backend`]: the one interface the engine uses — `encode_images` (a shared
+//!   [`ImageState`] per frame), `prefill` and `decode_step` so a scheduler can
+//!   batch queries across robots — over the model families:
+//!   - [`tabletop`]: rth's own ViT + encoder-decoder on candle;
+//!   - [`paligemma`]: PaliGemma (SigLIP + Gemma) from Hugging Face files.
 //! - [`fast_exp`]: a vectorizable exponential and QuickGELU for the inference kernels.
-//! - [`spatial_softmax`]: the keypoints' spatial softmax in one CPU pass, for inference.
 //! - [`decoding`]: constrained greedy decoding with continuous batching, and beam search.
 //! - [`checkpoint`]: checkpoint directories (`config.json`, `model.safetensors`,
 //!   `tokenizer.json`), loading with named errors, and `init` of untrained ones.
@@ -19,6 +20,7 @@
 //! - [`eval`]: offline evaluation: action MSE by motion source, motion accuracy, forced motions.
 
 pub mod action;
+pub mod backend;
 pub mod checkpoint;
 pub mod config;
 pub mod corrections;
@@ -28,28 +30,31 @@ pub mod error;
 pub mod eval;
 pub mod fast_exp;
 pub mod image_input;
-pub mod model;
 pub mod motion;
 pub mod nn;
+pub mod paligemma;
 pub mod policy;
 pub mod prompts;
-pub mod spatial_softmax;
 pub mod stats;
+pub mod tabletop;
 pub mod threads;
 pub mod training;
 pub mod vocab;
 
 pub use action::{ActionDim, ActionSpace, ActionTokenizer, DimKind};
-pub use checkpoint::{init_checkpoint, load_policy, load_policy_dir, CheckpointFiles, InitOptions};
-pub use config::{ArchConfig, CheckpointConfig};
+pub use backend::{Backend, BackendInfo, DecodeBatch, ImageState, PrefillItem, PrefilledQuery};
+pub use checkpoint::{
+    init_checkpoint, load_policy, load_policy_dir, load_policy_dir_as, CheckpointFiles, InitOptions,
+};
+pub use config::{ArchConfig, CheckpointConfig, PolicyConfig};
 pub use dataset::{Dataset, DatasetStep, DatasetSummary};
 pub use decoding::{Constraints, Finished, GreedyBatch, QueryKind};
 pub use error::{ModelError, Result};
 pub use image_input::Frame;
-pub use model::{BatchLimits, DecodeBatch, ImageState, PrefillItem, PrefilledQuery, RthModel};
 pub use motion::{LanguageMotion, MotionLabeler};
 pub use policy::{Policy, StepInput, StepMode, StepOutput};
 pub use stats::StatsSnapshot;
+pub use tabletop::model::{BatchLimits, RthModel};
 
 /// Where the committed default checkpoint lives: the RT-H policy trained on
 /// the simulator's five tasks (`checkpoints/rth-tabletop/README.md`).

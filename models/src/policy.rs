@@ -6,12 +6,13 @@ use std::sync::Arc;
 use candle_core::Tensor;
 
 use crate::action::ActionTokenizer;
-use crate::config::CheckpointConfig;
+use crate::backend::{Backend, BackendInfo, ImageState, PrefillItem, PrefilledQuery};
+use crate::config::{CheckpointConfig, PolicyConfig};
 use crate::decoding::{beam_search_motions, decode_greedy, Constraints, Finished, QueryKind};
 use crate::error::{ModelError, Result};
-use crate::image_input::{frame_to_tensor, Frame};
-use crate::model::{ImageState, PrefillItem, PrefilledQuery, RthModel};
+use crate::image_input::{frame_to_tensor_resampled, Frame};
 use crate::motion::MotionLabeler;
+use crate::tabletop::model::RthModel;
 use crate::vocab::PolicyTokenizer;
 
 /// How a robot step uses the two queries (DESIGN.md).
@@ -54,8 +55,10 @@ pub struct RankedMotion {
 }
 
 pub struct Policy {
-    pub config: CheckpointConfig,
-    pub model: RthModel,
+    pub config: PolicyConfig,
+    pub model: Backend,
+    /// Parameters in the weights.
+    pub parameters: usize,
     pub tokenizer: PolicyTokenizer,
     pub actions: ActionTokenizer,
     pub labeler: MotionLabeler,
@@ -63,23 +66,41 @@ pub struct Policy {
 }
 
 impl Policy {
+    /// A tabletop checkpoint's policy; `parameters` counts its weights.
     pub fn new(
         config: CheckpointConfig,
         tokenizer: PolicyTokenizer,
         model: RthModel,
+        parameters: usize,
+    ) -> Result<Self> {
+        Self::with_backend(
+            PolicyConfig::from(&config),
+            tokenizer,
+            Backend::Tabletop(model),
+            parameters,
+        )
+    }
+
+    /// A policy over any backend.
+    pub fn with_backend(
+        config: PolicyConfig,
+        tokenizer: PolicyTokenizer,
+        model: Backend,
+        parameters: usize,
     ) -> Result<Self> {
         let actions = ActionTokenizer::new(config.action_space.clone())?;
         let labeler = MotionLabeler::new(&config.action_space, &config.labeler)?;
         let constraints = Constraints::new(
             &tokenizer,
             &labeler,
-            config.architecture.vocab_size,
+            config.vocab_size,
             config.action_space.len(),
             config.max_motion_tokens,
         )?;
         Ok(Self {
             config,
             model,
+            parameters,
             tokenizer,
             actions,
             labeler,
@@ -89,23 +110,29 @@ impl Policy {
 
     /// A frame as the model's `[3, S, S]` input.
     pub fn frame_pixels(&self, frame: Frame<'_>) -> Result<Tensor> {
-        frame_to_tensor(
+        frame_to_tensor_resampled(
             frame,
-            self.config.architecture.image_size,
+            self.config.image_size,
             &self.config.image,
+            self.config.resample,
             self.model.device(),
         )
     }
 
+    /// The backend's family, size and dtype.
+    pub fn backend_info(&self) -> BackendInfo {
+        self.model.info(self.parameters)
+    }
+
     /// Whether the model reads a robot state beside each frame.
     pub fn reads_state(&self) -> bool {
-        self.config.architecture.state_dim > 0
+        !self.config.state_names.is_empty()
     }
 
     /// All-zero robot states for `n` frames (for warm-up and benchmarks);
     /// none for a pixels-only model.
     pub fn zero_states(&self, n: usize) -> Vec<Vec<f32>> {
-        match self.config.architecture.state_dim {
+        match self.config.state_names.len() {
             0 => vec![],
             dim => vec![vec![0.0; dim]; n],
         }
@@ -115,7 +142,7 @@ impl Policy {
     /// that every value is finite. Any state passes for a pixels-only model,
     /// which ignores it.
     pub fn check_state(&self, state: &[f32]) -> Result<()> {
-        let dim = self.config.architecture.state_dim;
+        let dim = self.config.state_names.len();
         if dim == 0 {
             return Ok(());
         }
@@ -156,7 +183,7 @@ impl Policy {
         states: &[Vec<f32>],
         frames: usize,
     ) -> Result<Option<Tensor>> {
-        let dim = self.config.architecture.state_dim;
+        let dim = self.config.state_names.len();
         if dim == 0 || states.is_empty() {
             return Ok(None);
         }
@@ -190,8 +217,8 @@ impl Policy {
     }
 
     fn prompt_ids(&self, prompt: String, field: &str) -> Result<Vec<u32>> {
-        let ids = self.tokenizer.encode(&prompt)?;
-        let max = self.config.architecture.max_prompt_len;
+        let ids = self.tokenizer.encode_prompt(&prompt)?;
+        let max = self.config.max_prompt_len;
         if ids.len() > max {
             return Err(ModelError::InvalidPrompt(format!(
                 "{field} is too long: the prompt has {} tokens, the model takes at most {max}",
@@ -254,7 +281,7 @@ impl Policy {
         let ids = self.tokenizer.encode(motion).ok()?;
         let fits = !ids.is_empty()
             && ids.len() <= self.config.max_motion_tokens
-            && !ids.contains(&self.tokenizer.unk);
+            && !self.tokenizer.unk.is_some_and(|unk| ids.contains(&unk));
         fits.then_some(ids)
     }
 
@@ -268,13 +295,9 @@ impl Policy {
         let bins: Vec<u32> = tokens
             .iter()
             .map(|&t| {
-                if self.tokenizer.is_action_token(t) {
-                    Ok(t - self.tokenizer.action_base)
-                } else {
-                    Err(ModelError::InvalidAction(format!(
-                        "token {t} is not an action token"
-                    )))
-                }
+                self.tokenizer.bin_of(t).ok_or_else(|| {
+                    ModelError::InvalidAction(format!("token {t} is not an action token"))
+                })
             })
             .collect::<Result<_>>()?;
         let action = self.actions.detokenize(&bins)?;

@@ -2,6 +2,8 @@
 //! a lower-cased word-level vocabulary for prompts, tasks and motions, special
 //! tokens, and one dedicated token per action bin.
 
+use std::collections::HashMap;
+
 use serde_json::json;
 use tokenizers::Tokenizer;
 
@@ -161,23 +163,33 @@ pub struct PolicyTokenizer {
     pub pad: u32,
     pub bos: u32,
     pub eos: u32,
-    pub unk: u32,
-    /// Id of `<act_0>`; bin `b` is `action_base + b`.
-    pub action_base: u32,
+    /// The unknown-word token, where the vocabulary has one.
+    pub unk: Option<u32>,
     pub bins: u32,
-    /// Ids of the words a motion phrase may contain.
-    pub motion_word_ids: Vec<u32>,
+    /// Token id of each action bin, bin 0 first.
+    action_ids: Vec<u32>,
+    bin_of_id: HashMap<u32, u32>,
+    /// Ids around every prompt's own (PaliGemma: `<bos>` before, "\n" after).
+    prompt_prefix: Vec<u32>,
+    prompt_suffix: Vec<u32>,
+}
+
+fn parse(bytes: &[u8]) -> Result<Tokenizer> {
+    Tokenizer::from_bytes(bytes)
+        .map_err(|e| ModelError::Tokenizer(format!("tokenizer.json does not parse: {e}")))
+}
+
+fn token_id(inner: &Tokenizer, t: &str) -> Result<u32> {
+    inner
+        .token_to_id(t)
+        .ok_or_else(|| ModelError::Tokenizer(format!("tokenizer.json has no token {t:?}")))
 }
 
 impl PolicyTokenizer {
+    /// The tabletop model's word-level tokenizer, with consecutive `<act_N>` tokens.
     pub fn from_bytes(bytes: &[u8], bins: u32) -> Result<Self> {
-        let inner = Tokenizer::from_bytes(bytes)
-            .map_err(|e| ModelError::Tokenizer(format!("tokenizer.json does not parse: {e}")))?;
-        let id = |t: &str| {
-            inner
-                .token_to_id(t)
-                .ok_or_else(|| ModelError::Tokenizer(format!("tokenizer.json has no token {t:?}")))
-        };
+        let inner = parse(bytes)?;
+        let id = |t: &str| token_id(&inner, t);
         let action_base = id(&action_token(0))?;
         for bin in 1..bins {
             if id(&action_token(bin))? != action_base + bin {
@@ -188,17 +200,88 @@ impl PolicyTokenizer {
                 )));
             }
         }
-        let motion_word_ids = MOTION_WORDS.iter().map(|w| id(w)).collect::<Result<_>>()?;
-        Ok(Self {
-            pad: id(PAD)?,
-            bos: id(BOS)?,
-            eos: id(EOS)?,
-            unk: id(UNK)?,
-            action_base,
-            bins,
-            motion_word_ids,
+        for w in MOTION_WORDS {
+            id(w)?;
+        }
+        Ok(Self::new(
+            id(PAD)?,
+            id(BOS)?,
+            id(EOS)?,
+            Some(id(UNK)?),
+            (0..bins).map(|b| action_base + b).collect(),
+            (vec![], vec![]),
             inner,
-        })
+        ))
+    }
+
+    /// A Hugging Face tokenizer (PaliGemma's: `<bos>`, `<eos>`, "\n"), its
+    /// action bins given as token ids (`bin_ids`, bin 0 first) or, where
+    /// `bin_ids` is `None`, token strings.
+    pub fn from_hf(bytes: &[u8], bins: HfActionTokens<'_>) -> Result<Self> {
+        let inner = parse(bytes)?;
+        let id = |t: &str| token_id(&inner, t);
+        let size = inner.get_vocab_size(true) as u32;
+        let action_ids: Vec<u32> = match bins {
+            HfActionTokens::OpenVla { bins } => {
+                if bins > size {
+                    return Err(ModelError::Tokenizer(format!(
+                        "tokenizer.json has {size} tokens, fewer than the {bins} action bins"
+                    )));
+                }
+                (0..bins).map(|b| size - 1 - b).collect()
+            }
+            HfActionTokens::Named(names) => names.iter().map(|t| id(t)).collect::<Result<_>>()?,
+        };
+        let bos = id(BOS)?;
+        let newline = id("\n")?;
+        let eos = id(EOS)?;
+        let pad = inner.token_to_id(PAD).unwrap_or(eos);
+        let unk = inner.token_to_id(UNK);
+        for &special in &[bos, eos, newline] {
+            if action_ids.contains(&special) {
+                return Err(ModelError::Tokenizer(format!(
+                    "action tokens include {:?}, which the prompts need",
+                    inner.id_to_token(special).unwrap_or_default()
+                )));
+            }
+        }
+        Ok(Self::new(
+            pad,
+            bos,
+            eos,
+            unk,
+            action_ids,
+            (vec![bos], vec![newline]),
+            inner,
+        ))
+    }
+
+    fn new(
+        pad: u32,
+        bos: u32,
+        eos: u32,
+        unk: Option<u32>,
+        action_ids: Vec<u32>,
+        (prompt_prefix, prompt_suffix): (Vec<u32>, Vec<u32>),
+        inner: Tokenizer,
+    ) -> Self {
+        let bin_of_id = action_ids
+            .iter()
+            .enumerate()
+            .map(|(b, &id)| (id, b as u32))
+            .collect();
+        Self {
+            inner,
+            pad,
+            bos,
+            eos,
+            unk,
+            bins: action_ids.len() as u32,
+            action_ids,
+            bin_of_id,
+            prompt_prefix,
+            prompt_suffix,
+        }
     }
 
     pub fn vocab_size(&self) -> usize {
@@ -220,6 +303,14 @@ impl PolicyTokenizer {
         Ok(enc.get_ids().to_vec())
     }
 
+    /// The ids of a whole prompt as the model reads it, framing tokens included.
+    pub fn encode_prompt(&self, text: &str) -> Result<Vec<u32>> {
+        let mut ids = self.prompt_prefix.clone();
+        ids.extend(self.encode(text)?);
+        ids.extend_from_slice(&self.prompt_suffix);
+        Ok(ids)
+    }
+
     /// Text of generated word tokens; special and action tokens are dropped.
     pub fn decode_words(&self, ids: &[u32]) -> Result<String> {
         self.inner
@@ -227,9 +318,31 @@ impl PolicyTokenizer {
             .map_err(|e| ModelError::Tokenizer(format!("cannot decode tokens: {e}")))
     }
 
-    pub fn is_action_token(&self, id: u32) -> bool {
-        (self.action_base..self.action_base + self.bins).contains(&id)
+    /// The token of action bin `bin` (< `bins`).
+    pub fn action_id(&self, bin: u32) -> u32 {
+        self.action_ids[bin as usize]
     }
+
+    pub fn action_ids(&self) -> &[u32] {
+        &self.action_ids
+    }
+
+    /// The bin a token stands for, if it is an action token.
+    pub fn bin_of(&self, id: u32) -> Option<u32> {
+        self.bin_of_id.get(&id).copied()
+    }
+
+    pub fn is_action_token(&self, id: u32) -> bool {
+        self.bin_of(id).is_some()
+    }
+}
+
+/// How a Hugging Face checkpoint's action bins map to tokens.
+pub enum HfActionTokens<'a> {
+    /// OpenVLA's convention: bin b is token id `V − 1 − b`, V the tokenizer's size.
+    OpenVla { bins: u32 },
+    /// One token string per bin, bin 0 first.
+    Named(&'a [String]),
 }
 
 #[cfg(test)]
@@ -247,10 +360,10 @@ mod tests {
         let ids = t
             .encode("Q: What skill should the robot do to pick the red cube? A: ")
             .unwrap();
-        assert!(!ids.contains(&t.unk), "{ids:?}");
+        assert!(!ids.contains(&t.unk.unwrap()), "{ids:?}");
         assert_eq!(ids.len(), 16);
         let ids = t.encode("pick the zebra").unwrap();
-        assert_eq!(ids[2], t.unk);
+        assert_eq!(Some(ids[2]), t.unk);
     }
 
     #[test]
@@ -263,7 +376,7 @@ mod tests {
             "stop",
         ] {
             let ids = t.encode(phrase).unwrap();
-            assert!(ids.iter().all(|i| t.motion_word_ids.contains(i)));
+            assert!(!ids.contains(&t.unk.unwrap()), "{phrase}");
             let back = t.decode_words(&ids).unwrap();
             assert_eq!(back, phrase);
             LanguageMotion::parse(&back).unwrap();
@@ -273,9 +386,10 @@ mod tests {
     #[test]
     fn action_tokens_are_consecutive_and_special() {
         let t = tok();
-        assert!(t.is_action_token(t.action_base + 255));
-        assert!(!t.is_action_token(t.action_base + 256));
-        assert_eq!(t.decode_words(&[t.action_base, t.eos]).unwrap(), "");
+        assert!(t.is_action_token(t.action_id(255)));
+        assert_eq!(t.action_id(255), t.action_id(0) + 255);
+        assert!(!t.is_action_token(t.action_id(255) + 1));
+        assert_eq!(t.decode_words(&[t.action_id(0), t.eos]).unwrap(), "");
     }
 
     #[test]

@@ -19,7 +19,7 @@ fn policy() -> Policy {
 }
 
 fn frames(policy: &Policy, n: usize) -> Vec<Tensor> {
-    let s = policy.config.architecture.image_size;
+    let s = policy.config.image_size;
     (0..n)
         .map(|i| {
             Tensor::randn(0f32, 1.0, (3, s, s), &Device::Cpu)
@@ -425,7 +425,7 @@ fn a_motion_draft_is_accepted_exactly_when_it_is_what_greedy_decoding_emits() {
         .collect();
     phrases.sort();
     phrases.dedup();
-    let bin = policy.tokenizer.action_base;
+    let bin = policy.tokenizer.action_id(0);
     for job in jobs(&policy).iter().filter(|j| j.kind == QueryKind::Motion) {
         let greedy = alone(&policy, &pixels, job).tokens;
         let q = prefill_alone(&policy, &pixels, job);
@@ -436,7 +436,7 @@ fn a_motion_draft_is_accepted_exactly_when_it_is_what_greedy_decoding_emits() {
             [greedy.as_slice(), &[greedy[0]]].concat(),
             [greedy.as_slice(), &[policy.constraints.eos]].concat(),
             vec![bin; greedy.len()],
-            vec![greedy[0]; policy.config.architecture.max_decode_len],
+            vec![greedy[0]; policy.model.max_decode_len()],
         ]);
         let drafts: Vec<MotionDraft> = candidates
             .iter()

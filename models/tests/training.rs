@@ -6,8 +6,9 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use rth_models::nn::Kernels;
+use rth_models::tabletop::model::PrefillItem;
 use rth_models::vocab::{build_tokenizer_json, PolicyTokenizer};
-use rth_models::{ArchConfig, PrefillItem, RthModel};
+use rth_models::{ArchConfig, RthModel};
 
 /// A small model with differentiable kernels whose weights live in the returned map.
 fn small_trainable_model(max_prompt_len: usize) -> (PolicyTokenizer, ArchConfig, VarMap, RthModel) {
@@ -62,7 +63,7 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
             .unwrap(),
     ];
     let prompts: Vec<&[u32]> = prompts.iter().map(|p| &p[..8]).collect();
-    let a = tokenizer.action_base;
+    let a = tokenizer.action_id(0);
     let inputs = Tensor::new(
         &[
             [tokenizer.bos, a + 3, a + 9, a + 200],
@@ -125,8 +126,8 @@ mod runs {
     use std::sync::atomic::{AtomicBool, Ordering};
 
     use candle_core::Device;
-    use rth_models::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
     use rth_models::nn::max_abs_diff;
+    use rth_models::tabletop::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
     use rth_models::training::examples::Augmentation;
     use rth_models::training::{
         read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR, LOG_FILE,
@@ -339,7 +340,7 @@ mod runs {
         let policy = load_policy_dir(&best, &Device::Cpu).unwrap();
         let names = ["hand_x", "hand_y", "hand_z", "hand_yaw", "gripper"];
         assert_eq!(policy.config.state_names, names);
-        assert_eq!(policy.config.architecture.state_dim, 5);
+        assert_eq!(policy.config.state_names.len(), 5);
 
         // The normalization is the training states', not the initial 0 and 1.
         let weights =
@@ -711,7 +712,7 @@ fn the_model_learns_to_answer_from_the_image() {
     )
     .unwrap();
     let prompt = tokenizer.encode("pick the red cube").unwrap();
-    let a = tokenizer.action_base;
+    let a = tokenizer.action_id(0);
     let inputs = Tensor::new(&[[tokenizer.bos], [tokenizer.bos]], &dev).unwrap();
     let targets = Tensor::new(&[a + 10, a + 200], &dev).unwrap();
     let mut loss_value = f32::INFINITY;

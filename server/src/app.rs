@@ -323,7 +323,7 @@ impl AppState {
                 })
                 .collect(),
             bins: cfg.action_space.bins,
-            image_size: cfg.architecture.image_size,
+            image_size: cfg.image_size,
             prompts: cfg.prompts.clone(),
             modes: MODES.to_vec(),
             state_names: cfg.state_names.clone(),

@@ -35,8 +35,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
+use rth_models::backend::{ImageState, PrefilledQuery};
 use rth_models::decoding::{verify_motion_drafts, GreedyBatch, MotionDraft, QueryKind};
-use rth_models::model::{ImageState, PrefilledQuery};
 use rth_models::policy::RankedMotion;
 use rth_models::threads::model_thread_pool;
 use rth_models::{Policy, PrefillItem};
@@ -524,7 +524,7 @@ impl Worker {
 
     /// One async step on a gray frame, so the first request pays no warm-up.
     fn warm_up(&mut self) -> rth_models::Result<()> {
-        let s = self.policy.config.architecture.image_size;
+        let s = self.policy.config.image_size;
         let pixels = Tensor::zeros(
             (3, s, s),
             candle_core::DType::F32,

@@ -9,8 +9,8 @@ use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::Instant;
 
+use rth_models::backend::ImageState;
 use rth_models::decoding::{decode_greedy, QueryKind};
-use rth_models::model::ImageState;
 use rth_models::threads::side_model_thread;
 use rth_models::Policy;
 

@@ -18,7 +18,7 @@ use tokio::sync::oneshot;
 const TASK: &str = "pick the red cube";
 
 fn pixels(policy: &Policy) -> Tensor {
-    let s = policy.config.architecture.image_size;
+    let s = policy.config.image_size;
     Tensor::zeros((3, s, s), candle_core::DType::F32, &Device::Cpu).unwrap()
 }
 

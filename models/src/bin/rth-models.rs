@@ -54,10 +54,17 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         keypoints: usize,
     },
-    /// Print a checkpoint's config.
+    /// Print a checkpoint's config: a tabletop config.json as it is; for
+    /// PaliGemma the backend, its architecture, rth.json and the action tokens.
     Info {
         #[arg(long, env = "RTH_CHECKPOINT", default_value = rth_models::DEFAULT_CHECKPOINT_DIR)]
         checkpoint: PathBuf,
+        /// Print instead every motion phrase the motion query may emit, one a line.
+        #[arg(long)]
+        motions: bool,
+        /// Weight dtype for PaliGemma checkpoints: f32, bf16 or f16.
+        #[arg(long, env = "RTH_DTYPE", default_value = "f32")]
+        dtype: String,
     },
     /// Label action vectors: one JSON array per stdin line → one JSON line with the motion.
     Label {
@@ -115,6 +122,9 @@ enum Command {
         flat: bool,
         #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
         threads: usize,
+        /// Weight dtype for PaliGemma checkpoints: f32, bf16 or f16.
+        #[arg(long, env = "RTH_DTYPE", default_value = "f32")]
+        dtype: String,
     },
 }
 
@@ -143,6 +153,9 @@ struct EvalArgs {
     include_failed: bool,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
+    /// Weight dtype for PaliGemma checkpoints: f32, bf16 or f16.
+    #[arg(long, env = "RTH_DTYPE", default_value = "f32")]
+    dtype: String,
 }
 
 #[derive(clap::Args)]
@@ -296,10 +309,19 @@ fn main() -> Result<()> {
                 cfg.architecture.width
             );
         }
-        Command::Info { checkpoint } => {
-            let policy = load_policy_dir(&checkpoint, &Device::Cpu)
-                .with_context(|| format!("loading {}", checkpoint.display()))?;
-            println!("{}", policy.config.to_json());
+        Command::Info {
+            checkpoint,
+            motions,
+            dtype,
+        } => {
+            let policy = commands::load(&checkpoint, &dtype)?;
+            if motions {
+                for phrase in policy.labeler.all_phrases() {
+                    println!("{phrase}");
+                }
+            } else {
+                println!("{}", commands::info_json(&checkpoint, &policy)?);
+            }
         }
         Command::Label { checkpoint } => {
             let policy = load_policy_dir(&checkpoint, &Device::Cpu)
@@ -379,10 +401,10 @@ fn main() -> Result<()> {
             top_k,
             flat,
             threads,
+            dtype,
         } => {
             let pool = model_thread_pool(threads)?;
-            let policy = load_policy_dir(&checkpoint, &Device::Cpu)
-                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            let policy = commands::load(&checkpoint, &dtype)?;
             let bytes =
                 std::fs::read(&image).with_context(|| format!("reading {}", image.display()))?;
             let out = pool.install(|| -> Result<serde_json::Value> {

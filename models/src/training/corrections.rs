@@ -203,7 +203,7 @@ fn example(
             .tokenize(&m.action)
             .map_err(|e| at(e.to_string()))?
             .iter()
-            .map(|b| policy.tokenizer.action_base + b)
+            .map(|&b| policy.tokenizer.action_id(b))
             .collect()
     } else {
         vec![]
@@ -230,7 +230,7 @@ fn example(
     Ok(Example {
         episode,
         frame_index: m.step_index as usize,
-        pixels: frame_pixels(path, record, policy.config.architecture.image_size)?,
+        pixels: frame_pixels(path, record, policy.config.image_size)?,
         state: m.state.clone(),
         action: m.action.clone(),
         action_tokens,
@@ -283,7 +283,7 @@ pub fn load_corrections(
         all: vec![],
         episodes: vec![],
         sources: vec![],
-        image_size: policy.config.architecture.image_size,
+        image_size: policy.config.image_size,
     };
     let mut summary = vec![];
     for (d, path) in paths.iter().enumerate() {

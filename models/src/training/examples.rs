@@ -69,7 +69,7 @@ impl Examples {
         include_failed: bool,
         mut progress: impl FnMut(usize),
     ) -> Result<Self> {
-        let size = policy.config.architecture.image_size;
+        let size = policy.config.image_size;
         let mut out = Examples {
             all: vec![],
             episodes: vec![],
@@ -155,7 +155,7 @@ impl Examples {
                         state: step.state,
                         action_tokens: bins
                             .iter()
-                            .map(|b| policy.tokenizer.action_base + b)
+                            .map(|&b| policy.tokenizer.action_id(b))
                             .collect(),
                         action: step.action,
                         motion: step.motion.clone(),

@@ -34,9 +34,11 @@ use crate::checkpoint::{
 use crate::config::{CheckpointConfig, CorrectionsUsed, ParentCheckpoint, TrainingRun};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
-use crate::model::{BatchLimits, PrefillItem, RthModel, PIXEL_MEAN, STATE_MEAN, STATE_STD};
 use crate::nn::Kernels;
 use crate::policy::Policy;
+use crate::tabletop::model::{
+    BatchLimits, PrefillItem, RthModel, PIXEL_MEAN, STATE_MEAN, STATE_STD,
+};
 use crate::vocab::PolicyTokenizer;
 use crate::ActionSpace;
 use corrections::{load_corrections, CorrectionQueries, MotionLabels};
@@ -230,7 +232,8 @@ impl Trainer {
         )?;
         let tokenizer =
             PolicyTokenizer::from_bytes(tokenizer_json.as_bytes(), config.action_space.bins)?;
-        let policy = Policy::new(config.clone(), tokenizer, serve_model)?;
+        let parameters = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+        let policy = Policy::new(config.clone(), tokenizer, serve_model, parameters)?;
         let mut vars: HashMap<String, Var> = varmap.data().lock().expect("not poisoned").clone();
         for fixed in [PIXEL_MEAN, STATE_MEAN, STATE_STD] {
             vars.remove(fixed);
@@ -343,7 +346,7 @@ impl Trainer {
     /// Teacher-forced mean cross-entropy of `targets` (padded to the longest, padding masked).
     fn sequence_loss(
         &self,
-        queries: &[Arc<crate::model::PrefilledQuery>],
+        queries: &[Arc<crate::tabletop::model::PrefilledQuery>],
         targets: &[&[u32]],
         bos: u32,
         device: &Device,
@@ -369,7 +372,8 @@ impl Trainer {
         let outputs = Tensor::from_vec(outputs, (b, t, 1), device)?;
         let count: f32 = mask.iter().sum();
         let mask = Tensor::from_vec(mask, (b, t), device)?;
-        let refs: Vec<&crate::model::PrefilledQuery> = queries.iter().map(|q| q.as_ref()).collect();
+        let refs: Vec<&crate::tabletop::model::PrefilledQuery> =
+            queries.iter().map(|q| q.as_ref()).collect();
         let logits = self.train_model.decode_teacher_forced(&refs, &inputs)?;
         let log_probs = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let picked = log_probs.gather(&outputs, 2)?.squeeze(2)?;

@@ -30,7 +30,7 @@ pub fn check_step(raw: RawStep) {
 /// Decodes and resizes a frame; an accepted one must have the model's input shape.
 pub fn check_frame(frame: &FrameInput) {
     if let Ok(pixels) = policy().frame_pixels(frame.as_frame()) {
-        let size = policy().config.architecture.image_size;
+        let size = policy().config.image_size;
         assert_eq!(pixels.dims(), [3, size, size]);
     }
 }

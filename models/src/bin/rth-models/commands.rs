@@ -16,7 +16,7 @@ use rth_models::training::corrections::{CorrectionQueries, MotionLabels};
 use rth_models::training::examples::{Augmentation, Examples};
 use rth_models::training::{curve::write_curve, read_log, train as run_training};
 use rth_models::training::{Progress, TrainOptions, LOG_FILE};
-use rth_models::{load_policy_dir, Policy};
+use rth_models::{load_policy_dir_as, Policy};
 use serde_json::json;
 
 use super::{EvalArgs, TrainArgs};
@@ -181,8 +181,38 @@ pub fn train(args: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn load(dir: &Path) -> Result<Policy> {
-    load_policy_dir(dir, &Device::Cpu).with_context(|| format!("loading {}", dir.display()))
+/// Loads any checkpoint directory, its weights in `dtype` (f32, bf16, f16).
+pub fn load(dir: &Path, dtype: &str) -> Result<Policy> {
+    let dtype = rth_models::paligemma::parse_dtype(dtype)?;
+    load_policy_dir_as(dir, dtype, &Device::Cpu)
+        .with_context(|| format!("loading {}", dir.display()))
+}
+
+/// `rth-models info`: a tabletop `config.json` as it is; for PaliGemma the
+/// backend, the architecture after defaults, `rth.json` and the action tokens.
+pub fn info_json(dir: &Path, policy: &Policy) -> Result<String> {
+    match policy.model {
+        rth_models::Backend::Tabletop(_) => {
+            let text = std::fs::read_to_string(dir.join("config.json"))?;
+            Ok(rth_models::CheckpointConfig::from_json(&text)?.to_json())
+        }
+        rth_models::Backend::PaliGemma(ref model) => {
+            let (_, rth) = rth_models::paligemma::checkpoint::read_configs(dir)?;
+            let ids = policy.tokenizer.action_ids();
+            let info = json!({
+                "backend": policy.backend_info(),
+                "architecture": model.config(),
+                "rth": rth,
+                "action_token_ids": {
+                    "bin_0": ids.first(),
+                    "bin_last": ids.last(),
+                    "count": ids.len(),
+                },
+                "policy": policy.config,
+            });
+            Ok(serde_json::to_string_pretty(&info)?)
+        }
+    }
 }
 
 fn spread(n: usize, limit: usize) -> Vec<usize> {
@@ -202,10 +232,14 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         json: json_out,
         include_failed,
         threads,
+        dtype,
     } = args;
     let pool = model_thread_pool(threads)?;
-    let rth = load(&checkpoint)?;
-    let flat = flat_checkpoint.as_deref().map(load).transpose()?;
+    let rth = load(&checkpoint, &dtype)?;
+    let flat = flat_checkpoint
+        .as_deref()
+        .map(|dir| load(dir, &dtype))
+        .transpose()?;
     let examples = Examples::load(&data, &rth, include_failed, |_| {})?;
     let idx = spread(examples.all.len(), max_steps);
     eprintln!(

@@ -16,13 +16,13 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use super::spatial_softmax;
 use crate::config::ArchConfig;
 use crate::error::{ModelError, Result};
 use crate::nn::{
     additive_mask, attention, embedding_table, lookup, merge_heads, single_query_attention,
     softmax_last_dim, split_heads, Kernels, LayerNorm, Linear, Mlp,
 };
-use crate::spatial_softmax;
 use crate::stats::{ModelStats, StatsSnapshot};
 
 /// Keys and values of one attention layer, each `[B, H, T, Dh]`.
