@@ -73,6 +73,10 @@ pub struct ModelView {
     pub modes: Vec<&'static str>,
     /// The robot state values each step must send, in order (empty: none).
     pub state_names: Vec<String>,
+    /// `tabletop` or `paligemma`.
+    pub backend: &'static str,
+    pub parameters: usize,
+    pub dtype: &'static str,
 }
 
 /// An episode's reported outcome, as recorded.
@@ -308,6 +312,7 @@ impl AppState {
 
     pub fn model(&self) -> ModelView {
         let cfg = &self.policy.config;
+        let backend = self.policy.backend_info();
         ModelView {
             name: cfg.name.clone(),
             trained: cfg.trained,
@@ -327,6 +332,9 @@ impl AppState {
             prompts: cfg.prompts.clone(),
             modes: MODES.to_vec(),
             state_names: cfg.state_names.clone(),
+            backend: backend.family,
+            parameters: backend.parameters,
+            dtype: backend.dtype,
         }
     }
 

@@ -22,9 +22,13 @@ pub struct ServerConfig {
     /// HTTP (JSON, metrics, health) listen address.
     #[arg(long, env = "RTH_HTTP_ADDR", default_value = "127.0.0.1:8080")]
     pub http_addr: SocketAddr,
-    /// Checkpoint directory; the embedded trained `rth-tabletop` when unset.
+    /// Checkpoint directory: rth's tabletop format, or PaliGemma's Hugging
+    /// Face files with an `rth.json`; the embedded trained `rth-tabletop` when unset.
     #[arg(long, env = "RTH_CHECKPOINT")]
     pub checkpoint: Option<PathBuf>,
+    /// Weight dtype: f32, or bf16 / f16 for a PaliGemma checkpoint.
+    #[arg(long, env = "RTH_DTYPE", default_value = "f32", value_parser = ["f32", "bf16", "f16"])]
+    pub dtype: String,
     /// Model threads (RAYON_NUM_THREADS is set to this).
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = 1)]
     pub threads: usize,

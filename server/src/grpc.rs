@@ -203,6 +203,9 @@ fn model_info(v: ModelView) -> pb::ModelInfo {
             flat: v.prompts.flat,
         }),
         modes: v.modes.iter().map(|m| mode_to_pb(m) as i32).collect(),
+        backend: v.backend.to_string(),
+        parameters: v.parameters as u64,
+        dtype: v.dtype.to_string(),
     }
 }
 

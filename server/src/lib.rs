@@ -94,12 +94,24 @@ impl RunningServer {
 /// Loads the checkpoint, starts the model thread, binds both listeners and serves.
 pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let metrics = metrics::install();
-    let files = match &config.checkpoint {
-        Some(dir) => rth_models::CheckpointFiles::read_dir(dir)?,
-        None => embedded::default_checkpoint(),
+    let dtype = rth_models::paligemma::parse_dtype(&config.dtype)?;
+    let policy = match &config.checkpoint {
+        Some(dir) => rth_models::load_policy_dir_as(dir, dtype, &Device::Cpu),
+        None if config.dtype != "f32" => Err(rth_models::ModelError::InvalidConfig(format!(
+            "--dtype {} is for PaliGemma checkpoints; the embedded tabletop default runs in f32",
+            config.dtype
+        ))),
+        None => rth_models::load_policy(&embedded::default_checkpoint(), &Device::Cpu),
     };
-    let policy =
-        Arc::new(rth_models::load_policy(&files, &Device::Cpu).context("loading the checkpoint")?);
+    let policy = Arc::new(policy.context("loading the checkpoint")?);
+    let backend = policy.backend_info();
+    tracing::info!(
+        checkpoint = %policy.config.name,
+        backend = backend.family,
+        parameters = backend.parameters,
+        dtype = backend.dtype,
+        "loaded the checkpoint"
+    );
     if !policy.config.trained {
         tracing::warn!(
             "checkpoint {} is UNTRAINED: its motions and actions are meaningless",

@@ -9,6 +9,7 @@ use tonic::transport::Channel;
 
 /// The simulator's home pose as robot state (hand_x, hand_y, hand_z, hand_yaw, gripper),
 /// which the embedded checkpoint reads beside each frame.
+#[allow(dead_code)]
 pub const HOME_STATE: [f32; 5] = [0.0, 0.0, 0.25, 0.0, -1.0];
 
 pub struct TestServer {
