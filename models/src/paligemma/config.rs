@@ -235,7 +235,7 @@ impl PaliGemmaConfig {
                 .unwrap_or(10_000.0),
             rms_norm_eps: t.rms_norm_eps.unwrap_or(1e-6),
         };
-        if text.num_attention_heads % text.num_key_value_heads != 0 {
+        if !text.num_attention_heads.is_multiple_of(text.num_key_value_heads) {
             return Err(bad(
                 HF_CONFIG_FILE,
                 format!(
@@ -244,7 +244,7 @@ impl PaliGemmaConfig {
                 ),
             ));
         }
-        if text.head_dim % 2 != 0 {
+        if !text.head_dim.is_multiple_of(2) {
             return Err(bad(
                 HF_CONFIG_FILE,
                 "text_config.head_dim must be even (RoPE)",
@@ -302,13 +302,13 @@ impl PaliGemmaConfig {
                 "vision_config.num_channels must be 3 (RGB)",
             ));
         }
-        if vision.image_size % vision.patch_size != 0 {
+        if !vision.image_size.is_multiple_of(vision.patch_size) {
             return Err(bad(
                 HF_CONFIG_FILE,
                 "vision_config.image_size must be a multiple of patch_size",
             ));
         }
-        if vision.hidden_size % vision.num_attention_heads != 0 {
+        if !vision.hidden_size.is_multiple_of(vision.num_attention_heads) {
             return Err(bad(
                 HF_CONFIG_FILE,
                 "vision_config.hidden_size must be a multiple of num_attention_heads",
