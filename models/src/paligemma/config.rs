@@ -235,7 +235,10 @@ impl PaliGemmaConfig {
                 .unwrap_or(10_000.0),
             rms_norm_eps: t.rms_norm_eps.unwrap_or(1e-6),
         };
-        if !text.num_attention_heads.is_multiple_of(text.num_key_value_heads) {
+        if !text
+            .num_attention_heads
+            .is_multiple_of(text.num_key_value_heads)
+        {
             return Err(bad(
                 HF_CONFIG_FILE,
                 format!(
@@ -308,7 +311,10 @@ impl PaliGemmaConfig {
                 "vision_config.image_size must be a multiple of patch_size",
             ));
         }
-        if !vision.hidden_size.is_multiple_of(vision.num_attention_heads) {
+        if !vision
+            .hidden_size
+            .is_multiple_of(vision.num_attention_heads)
+        {
             return Err(bad(
                 HF_CONFIG_FILE,
                 "vision_config.hidden_size must be a multiple of num_attention_heads",
