@@ -1,7 +1,10 @@
-//! PaliGemma backend benchmark: one async robot step (a frame through the
+//! PaliGemma backend benchmark, on any PaliGemma checkpoint directory, for N
+//! robots batched: one async step with both queries (each frame through the
 //! vision tower once, then its action and next-step motion queries prefilled
-//! and decoded together, constrained) for N robots batched, on any PaliGemma
-//! checkpoint directory. Loading time and resident memory are reported too.
+//! and decoded together, constrained), split by phase, whose rounds give the
+//! steps/s; and how long the robots wait for their actions when the action
+//! queries run first, as the server runs them. Loading time and resident
+//! memory are reported too.
 //!
 //! `cargo bench -p rth-models --bench paligemma -- --checkpoint DIR
 //! [--robots 1,4,16] [--rounds 5] [--threads 2] [--dtype f32] [--json]`
@@ -10,12 +13,13 @@
 //! `transformers` on the same weights and prints both in one table.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use rth_models::decoding::QueryKind;
+use rth_models::decoding::{decode_greedy, QueryKind};
 use rth_models::threads::model_thread_pool;
-use rth_models::{load_policy_dir_as, Policy};
+use rth_models::{load_policy_dir_as, Policy, PrefillItem};
 
 const TASK: &str = "pick the red cube";
 const PREVIOUS_MOTION: &str = "move arm forward";
@@ -85,23 +89,78 @@ fn frames(policy: &Policy, n: usize) -> Vec<Tensor> {
         .collect()
 }
 
-/// One async step for every robot: encode, then action + next-motion queries
-/// prefilled and decoded in one batch. Returns (wall time, tokens decoded).
-fn async_round(policy: &Policy, pixels: &[Tensor]) -> (Duration, usize) {
-    let start = Instant::now();
-    let images = policy.encode_pixels(pixels, &[]).expect("encode");
-    let mut queries = Vec::with_capacity(2 * images.len());
-    for image in &images {
-        let action = policy.action_prompt(TASK, PREVIOUS_MOTION).expect("prompt");
-        queries.push((QueryKind::Action, image, action));
-        queries.push((
-            QueryKind::Motion,
-            image,
-            policy.motion_prompt(TASK).expect("prompt"),
-        ));
+/// The times of one round's phases.
+struct Round {
+    /// Vision tower and projector, once per frame (shared by both queries).
+    encode: Duration,
+    /// Each query's prefix (image tokens, prompt) through Gemma.
+    prefill: Duration,
+    /// Constrained greedy decoding of all rows together.
+    decode: Duration,
+    tokens: usize,
+}
+
+impl Round {
+    fn total(&self) -> Duration {
+        self.encode + self.prefill + self.decode
     }
-    let done = policy.run_queries(&queries).expect("decode");
-    (start.elapsed(), done.iter().map(|f| f.tokens.len()).sum())
+}
+
+/// One async step for every robot: encode, then action + next-motion queries
+/// prefilled and decoded in one batch.
+fn async_round(policy: &Policy, pixels: &[Tensor]) -> Round {
+    let t = Instant::now();
+    let images = policy.encode_pixels(pixels, &[]).expect("encode");
+    let encode = t.elapsed();
+    let prompts: Vec<(QueryKind, Vec<u32>)> = vec![
+        (
+            QueryKind::Action,
+            policy.action_prompt(TASK, PREVIOUS_MOTION).expect("prompt"),
+        ),
+        (
+            QueryKind::Motion,
+            policy.motion_prompt(TASK).expect("prompt"),
+        ),
+    ];
+    let items: Vec<PrefillItem> = images
+        .iter()
+        .flat_map(|image| {
+            prompts
+                .iter()
+                .map(move |(_, prompt)| PrefillItem { image, prompt })
+        })
+        .collect();
+    let t = Instant::now();
+    let prefilled = policy.model.prefill(&items).expect("prefill");
+    let prefill = t.elapsed();
+    let jobs = prefilled
+        .into_iter()
+        .zip(prompts.iter().cycle())
+        .map(|(q, (kind, _))| (*kind, Arc::new(q)))
+        .collect();
+    let t = Instant::now();
+    let done = decode_greedy(&policy.model, &policy.constraints, jobs, false).expect("decode");
+    Round {
+        encode,
+        prefill,
+        decode: t.elapsed(),
+        tokens: done.iter().map(|f| f.tokens.len()).sum(),
+    }
+}
+
+/// How long a robot waits for its action when the action query runs first
+/// (as `rth-server` runs an async step: the next-step motion follows, beside
+/// or after it): the frames encoded, then only their action queries.
+fn action_first(policy: &Policy, pixels: &[Tensor]) -> Duration {
+    let t = Instant::now();
+    let images = policy.encode_pixels(pixels, &[]).expect("encode");
+    let prompt = policy.action_prompt(TASK, PREVIOUS_MOTION).expect("prompt");
+    let queries: Vec<_> = images
+        .iter()
+        .map(|image| (QueryKind::Action, image, prompt.clone()))
+        .collect();
+    policy.run_queries(&queries).expect("decode");
+    t.elapsed()
 }
 
 fn main() {
@@ -139,33 +198,43 @@ fn main() {
             resident as f64 / weight_bytes.max(1) as f64,
             a.threads
         );
-        println!("| robots | async step, median ms | steps/s | tokens/round |");
-        println!("|---|---|---|---|");
+        println!("| robots | async step, median ms | steps/s | encode ms | prefill ms | decode ms | tokens/round |");
+        println!("|---|---|---|---|---|---|---|---|");
     }
     pool.install(|| {
         for &n in &a.robots {
             let pixels = frames(&policy, n);
             async_round(&policy, &pixels);
-            let mut times = vec![];
-            let mut tokens = 0;
-            for _ in 0..a.rounds {
-                let (time, t) = async_round(&policy, &pixels);
-                times.push(time);
-                tokens = t;
-            }
-            times.sort();
-            let med = times[times.len() / 2].as_secs_f64();
+            let mut rounds: Vec<Round> = (0..a.rounds)
+                .map(|_| async_round(&policy, &pixels))
+                .collect();
+            rounds.sort_by_key(Round::total);
+            let mut firsts: Vec<Duration> = (0..a.rounds)
+                .map(|_| action_first(&policy, &pixels))
+                .collect();
+            firsts.sort();
+            let first = firsts[firsts.len() / 2];
+            let r = &rounds[rounds.len() / 2];
+            let ms = |d: Duration| d.as_secs_f64() * 1e3;
+            let med = r.total().as_secs_f64();
             if a.json {
                 println!(
                     "{}",
                     serde_json::json!({"impl": "rth", "robots": n, "round_ms": med * 1e3,
-                        "steps_per_s": n as f64 / med, "tokens": tokens})
+                        "steps_per_s": n as f64 / med, "action_first_ms": ms(first),
+                        "encode_ms": ms(r.encode),
+                        "prefill_ms": ms(r.prefill), "decode_ms": ms(r.decode), "tokens": r.tokens})
                 );
             } else {
                 println!(
-                    "| {n} | {:.1} | {:.2} | {tokens} |",
+                    "| {n} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} | {} |",
+                    ms(first),
                     med * 1e3,
-                    n as f64 / med
+                    n as f64 / med,
+                    ms(r.encode),
+                    ms(r.prefill),
+                    ms(r.decode),
+                    r.tokens
                 );
             }
         }

@@ -111,14 +111,16 @@ def config(vocab, image_token, tiny=True):
             hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
             image_size=224, patch_size=16, vision_use_head=False, projection_dim=2048,
         )
+        # Gemma's shape at half width, with a vocabulary padded to 32768 so the
+        # output head costs what a real one does per token.
         text = GemmaConfig(
-            hidden_size=2048, intermediate_size=16384, num_hidden_layers=6, num_attention_heads=8,
-            num_key_value_heads=1, head_dim=256, vocab_size=vocab, max_position_embeddings=8192,
+            hidden_size=1024, intermediate_size=8192, num_hidden_layers=6, num_attention_heads=8,
+            num_key_value_heads=1, head_dim=128, vocab_size=32768, max_position_embeddings=8192,
         )
-        hidden = 2048
+        hidden = 1024
     return PaliGemmaConfig(
         vision_config=vision.to_dict(), text_config=text.to_dict(), image_token_index=image_token,
-        projection_dim=hidden, hidden_size=hidden, vocab_size=vocab,
+        projection_dim=hidden, hidden_size=hidden, vocab_size=text.vocab_size,
         pad_token_id=0, eos_token_id=1, bos_token_id=2,
     )
 

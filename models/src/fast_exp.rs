@@ -79,6 +79,35 @@ fn quick_gelu_portable(values: &mut [f32]) {
     }
 }
 
+/// `gelu_tanh(g) · u` elementwise (Gemma's gated MLP), in one pass. GELU's tanh
+/// form is rewritten through the logistic function, `0.5 (1 + tanh z) = σ(2z)`,
+/// so it takes the vectorized exponential instead of a `tanhf` call per element.
+pub fn gelu_tanh_gated(gate: &[f32], up: &[f32]) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU was just found to support AVX2.
+        return unsafe { gelu_tanh_gated_avx2(gate, up) };
+    }
+    gelu_tanh_gated_portable(gate, up)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn gelu_tanh_gated_avx2(gate: &[f32], up: &[f32]) -> Vec<f32> {
+    gelu_tanh_gated_portable(gate, up)
+}
+
+#[inline(always)]
+fn gelu_tanh_gated_portable(gate: &[f32], up: &[f32]) -> Vec<f32> {
+    // 2 · √(2/π), and 2 · √(2/π) · 0.044715.
+    const A: f32 = 1.595_769_1;
+    const B: f32 = 0.071_354_82;
+    gate.iter()
+        .zip(up)
+        .map(|(&x, &u)| x * sigmoid(x * (A + B * x * x)) * u)
+        .collect()
+}
+
 /// Softmax of each `row_len` run of `values`, in place: the row's maximum,
 /// then `e^(x − max)` and their sum, then the division.
 pub fn softmax_rows_in_place(values: &mut [f32], row_len: usize) {
@@ -154,6 +183,21 @@ mod tests {
         let mut extremes = [-1e30f32, 1e30, 0.0];
         quick_gelu_in_place(&mut extremes);
         assert_eq!(extremes, [-0.0, 1e30, 0.0]);
+    }
+
+    #[test]
+    fn gated_gelu_matches_the_tanh_formula() {
+        let gate: Vec<f32> = (-2000..=2000).map(|i| i as f32 / 100.0).collect();
+        let up: Vec<f32> = gate.iter().map(|g| 1.5 - g / 10.0).collect();
+        let ours = gelu_tanh_gated(&gate, &up);
+        for ((&x, &u), ours) in gate.iter().zip(&up).zip(ours) {
+            let z = (2.0 / std::f32::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
+            let exact = 0.5 * x * (1.0 + z.tanh()) * u;
+            assert!(
+                (ours - exact).abs() <= 2e-6 * exact.abs().max(1.0),
+                "{x}: {ours} vs {exact}"
+            );
+        }
     }
 
     #[test]

@@ -304,6 +304,18 @@ impl Activation {
     }
 }
 
+/// `gelu_tanh(gate) · up`: one fused pass for f32 on the CPU, tensor ops elsewhere.
+pub fn gated_gelu_tanh(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if gate.shape() == up.shape() {
+        if let Some(out) = cpu_f32_kernel([gate, up], gate.shape(), |[g, u]| {
+            crate::fast_exp::gelu_tanh_gated(g, u)
+        })? {
+            return Ok(out);
+        }
+    }
+    gate.gelu()? * up
+}
+
 /// The last dimension's softmax with the vectorized exponential (`fast_exp`).
 fn fused_softmax_last_dim(x: &Tensor) -> Result<Option<Tensor>> {
     match x.dims().last() {

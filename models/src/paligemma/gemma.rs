@@ -82,8 +82,10 @@ struct Mlp {
 
 impl Mlp {
     fn forward(&self, x: &Tensor) -> CResult<Tensor> {
-        self.down
-            .forward(&(self.gate.forward(x)?.gelu()? * self.up.forward(x)?)?)
+        self.down.forward(&crate::nn::gated_gelu_tanh(
+            &self.gate.forward(x)?,
+            &self.up.forward(x)?,
+        )?)
     }
 }
 
