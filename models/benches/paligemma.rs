@@ -7,7 +7,7 @@
 //! memory are reported too.
 //!
 //! `cargo bench -p rth-models --bench paligemma -- --checkpoint DIR
-//! [--robots 1,4,16] [--rounds 5] [--threads 2] [--dtype f32] [--json]`
+//! [--robots 1,4,16] [--rounds 5] [--threads 2] [--dtype f32] [--device cpu] [--json]`
 //!
 //! `models/benches/paligemma_vs_transformers.py` runs it beside
 //! `transformers` on the same weights and prints both in one table.
@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use rth_models::decoding::{decode_greedy, QueryKind};
 use rth_models::threads::model_thread_pool;
 use rth_models::{load_policy_dir_as, Policy, PrefillItem};
@@ -30,6 +30,7 @@ struct Args {
     rounds: usize,
     threads: usize,
     dtype: String,
+    device: String,
     json: bool,
 }
 
@@ -40,6 +41,7 @@ fn args() -> Args {
         rounds: 5,
         threads: 2,
         dtype: "f32".into(),
+        device: "cpu".into(),
         json: false,
     };
     let mut it = std::env::args().skip(1);
@@ -56,6 +58,7 @@ fn args() -> Args {
             "--rounds" => a.rounds = value().parse().expect("rounds"),
             "--threads" => a.threads = value().parse().expect("threads"),
             "--dtype" => a.dtype = value(),
+            "--device" => a.device = value(),
             "--json" => a.json = true,
             "--bench" => {}
             other => panic!("unknown argument {other}"),
@@ -84,7 +87,7 @@ fn frames(policy: &Policy, n: usize) -> Vec<Tensor> {
             let values: Vec<f32> = (0..3 * s * s)
                 .map(|i| (((i * 31 + r * 97) % 255) as f32 / 127.5) - 1.0)
                 .collect();
-            Tensor::from_vec(values, (3, s, s), &Device::Cpu).expect("shape")
+            Tensor::from_vec(values, (3, s, s), policy.model.device()).expect("shape")
         })
         .collect()
 }
@@ -169,7 +172,8 @@ fn main() {
     let before = resident_bytes().unwrap_or(0);
     let t = Instant::now();
     let dtype = rth_models::paligemma::parse_dtype(&a.dtype).expect("dtype");
-    let policy = load_policy_dir_as(&a.checkpoint, dtype, &Device::Cpu).expect("load");
+    let device = rth_models::paligemma::parse_device(&a.device).expect("device");
+    let policy = load_policy_dir_as(&a.checkpoint, dtype, &device).expect("load");
     let load = t.elapsed();
     let resident = resident_bytes().unwrap_or(0).saturating_sub(before);
     let info = policy.backend_info();
@@ -198,7 +202,7 @@ fn main() {
             resident as f64 / weight_bytes.max(1) as f64,
             a.threads
         );
-        println!("| robots | async step, median ms | steps/s | encode ms | prefill ms | decode ms | tokens/round |");
+        println!("| robots | action ready, action first, ms | both queries, batched, ms | steps/s | encode ms | prefill ms | decode ms | tokens/round |");
         println!("|---|---|---|---|---|---|---|---|");
     }
     pool.install(|| {

@@ -100,7 +100,7 @@ fn gelu_tanh_gated_avx2(gate: &[f32], up: &[f32]) -> Vec<f32> {
 #[inline(always)]
 fn gelu_tanh_gated_portable(gate: &[f32], up: &[f32]) -> Vec<f32> {
     // 2 · √(2/π), and 2 · √(2/π) · 0.044715.
-    const A: f32 = 1.595_769_1;
+    const A: f32 = 1.595_769;
     const B: f32 = 0.071_354_82;
     gate.iter()
         .zip(up)

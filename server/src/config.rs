@@ -29,6 +29,9 @@ pub struct ServerConfig {
     /// Weight dtype: f32, or bf16 / f16 for a PaliGemma checkpoint.
     #[arg(long, env = "RTH_DTYPE", default_value = "f32", value_parser = ["f32", "bf16", "f16"])]
     pub dtype: String,
+    /// Where the model runs: cpu, or cuda / metal in a build with that feature.
+    #[arg(long, env = "RTH_DEVICE", default_value = "cpu", value_parser = ["cpu", "cuda", "metal"])]
+    pub device: String,
     /// Model threads (RAYON_NUM_THREADS is set to this).
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = 1)]
     pub threads: usize,

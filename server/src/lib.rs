@@ -35,7 +35,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use candle_core::Device;
 use rth_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -95,13 +94,14 @@ impl RunningServer {
 pub async fn start(config: ServerConfig) -> anyhow::Result<RunningServer> {
     let metrics = metrics::install();
     let dtype = rth_models::paligemma::parse_dtype(&config.dtype)?;
+    let device = rth_models::paligemma::parse_device(&config.device)?;
     let policy = match &config.checkpoint {
-        Some(dir) => rth_models::load_policy_dir_as(dir, dtype, &Device::Cpu),
+        Some(dir) => rth_models::load_policy_dir_as(dir, dtype, &device),
         None if config.dtype != "f32" => Err(rth_models::ModelError::InvalidConfig(format!(
             "--dtype {} is for PaliGemma checkpoints; the embedded tabletop default runs in f32",
             config.dtype
         ))),
-        None => rth_models::load_policy(&embedded::default_checkpoint(), &Device::Cpu),
+        None => rth_models::load_policy(&embedded::default_checkpoint(), &device),
     };
     let policy = Arc::new(policy.context("loading the checkpoint")?);
     let backend = policy.backend_info();

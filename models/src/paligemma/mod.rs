@@ -25,6 +25,11 @@ use config::PaliGemmaConfig;
 use gemma::{Gemma, HfLinear, RowCache};
 use weights::KeyLayout;
 
+/// Most queries prefilled in one batch: a prefix is hundreds of positions
+/// (PaliGemma-3B: 256 image tokens and the prompt), so a few queries already
+/// fill the matmuls, and larger batches only grow the MLP's intermediates.
+const PREFILL_CHUNK: usize = 4;
+
 /// A frame's projector output `[1, image_tokens, hidden]`, shared by its queries.
 pub struct ImageFeatures {
     features: Tensor,
@@ -248,8 +253,28 @@ impl PaliGemma {
     }
 
     /// Runs each query's prefix (its frame's image features, then the prompt
-    /// ids: `<bos>`, prompt, "\n"), padded to the longest and batched.
+    /// ids: `<bos>`, prompt, "\n"), in chunks of at most [`PREFILL_CHUNK`]
+    /// queries, each padded to its longest prompt; results in input order.
     pub fn prefill(&self, items: &[(&Arc<ImageFeatures>, &[u32])]) -> Result<Vec<PrefilledQuery>> {
+        let mut order: Vec<usize> = (0..items.len()).collect();
+        order.sort_by_key(|&i| items[i].1.len());
+        let mut out: Vec<Option<PrefilledQuery>> = (0..items.len()).map(|_| None).collect();
+        for chunk in order.chunks(PREFILL_CHUNK) {
+            let part: Vec<_> = chunk.iter().map(|&i| items[i]).collect();
+            for (&i, q) in chunk.iter().zip(self.prefill_chunk(&part)?) {
+                out[i] = Some(q);
+            }
+        }
+        Ok(out
+            .into_iter()
+            .map(|q| q.expect("every item is in one chunk"))
+            .collect())
+    }
+
+    fn prefill_chunk(
+        &self,
+        items: &[(&Arc<ImageFeatures>, &[u32])],
+    ) -> Result<Vec<PrefilledQuery>> {
         if items.is_empty() {
             return Ok(vec![]);
         }
@@ -382,6 +407,22 @@ impl PaliGemma {
     }
 }
 
+/// The devices `--device` takes: `cpu`, or `cuda` / `metal` (device 0) in a
+/// build with that cargo feature; a build without it says so.
+pub fn parse_device(name: &str) -> Result<Device> {
+    let device = match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Device::new_cuda(0),
+        "metal" => Device::new_metal(0),
+        other => {
+            return Err(ModelError::InvalidConfig(format!(
+                "device {other:?} is not cpu, cuda or metal"
+            )))
+        }
+    };
+    device.map_err(|e| ModelError::InvalidConfig(format!("device {name}: {e}")))
+}
+
 /// The dtype names `--dtype` takes.
 pub fn parse_dtype(name: &str) -> Result<DType> {
     match name {
@@ -391,5 +432,23 @@ pub fn parse_dtype(name: &str) -> Result<DType> {
         other => Err(ModelError::InvalidConfig(format!(
             "dtype {other:?} is not f32, bf16 or f16"
         ))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_and_dtypes_are_named_or_refused_by_name() {
+        assert!(parse_device("cpu").unwrap().is_cpu());
+        let err = parse_device("tpu").unwrap_err().to_string();
+        assert!(err.contains("tpu"), "{err}");
+        if !cfg!(feature = "cuda") {
+            let err = parse_device("cuda").unwrap_err().to_string();
+            assert!(err.contains("device cuda"), "{err}");
+        }
+        assert_eq!(parse_dtype("bf16").unwrap(), DType::BF16);
+        assert!(parse_dtype("f64").unwrap_err().to_string().contains("f64"));
     }
 }
