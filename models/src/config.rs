@@ -356,6 +356,10 @@ pub struct PolicyConfig {
     pub vocab_size: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub training_run: Option<TrainingRun>,
+    /// OpenVLA's bin centres and percentiles, in place of uniform bins over
+    /// each dimension's range (PaliGemma checkpoints that say so).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub openvla_normalization: Option<crate::paligemma::config::OpenVlaNormalization>,
 }
 
 impl From<&CheckpointConfig> for PolicyConfig {
@@ -375,6 +379,7 @@ impl From<&CheckpointConfig> for PolicyConfig {
             state_names: c.state_names.clone(),
             vocab_size: c.architecture.vocab_size,
             training_run: c.training_run.clone(),
+            openvla_normalization: None,
         }
     }
 }

@@ -300,7 +300,10 @@ impl Policy {
                 })
             })
             .collect::<Result<_>>()?;
-        let action = self.actions.detokenize(&bins)?;
+        let action = match &self.config.openvla_normalization {
+            Some(norm) => norm.decode(&bins),
+            None => self.actions.detokenize(&bins)?,
+        };
         Ok((bins, action))
     }
 

@@ -415,3 +415,31 @@ fn bad_checkpoints_name_the_file_and_the_field() {
         .to_string();
     assert!(err.contains("model.safetensors"), "{err}");
 }
+
+#[test]
+fn openvla_normalization_decodes_bins_to_its_centres_and_percentiles() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_fixture(dir.path(), false);
+    let path = dir.path().join("rth.json");
+    let mut rth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let q01: Vec<f32> = (0..8).map(|i| -0.1 * i as f32).collect();
+    let q99: Vec<f32> = (0..8).map(|i| 0.2 * i as f32 + 0.1).collect();
+    rth["normalization"] = serde_json::json!({"q01": q01, "q99": q99});
+    std::fs::write(&path, rth.to_string()).unwrap();
+    let policy = load_policy_dir(dir.path(), &Device::Cpu).unwrap();
+    let case = &expected().cases[1];
+    let (bins, action) = policy.action_values(&case.tokens).unwrap();
+    for (i, (&b, &a)) in bins.iter().zip(&action).enumerate() {
+        let centre = -1.0 + (2 * b.min(254) + 1) as f32 / 255.0;
+        let want = 0.5 * (centre + 1.0) * (q99[i] - q01[i]) + q01[i];
+        assert!((a - want).abs() < 1e-6, "dimension {i}: {a} vs {want}");
+    }
+    rth["normalization"]["q01"] = serde_json::json!([0.0]);
+    std::fs::write(&path, rth.to_string()).unwrap();
+    let err = load_policy_dir(dir.path(), &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("normalization"), "{err}");
+}

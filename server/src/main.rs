@@ -11,7 +11,15 @@ async fn main() -> Result<()> {
         )
         .init();
     let config = ServerConfig::parse();
-    let server = rth_server::start(config).await?;
+    let server = match rth_server::start(config).await {
+        Ok(server) => server,
+        Err(e) => {
+            // A checkpoint, config file or address the server cannot use: one
+            // line naming it, and the exit status of a usage error.
+            eprintln!("rth-server: {e:#}");
+            std::process::exit(2);
+        }
+    };
     shutdown_signal().await?;
     tracing::info!("shutting down");
     server.shutdown().await;

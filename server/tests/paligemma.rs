@@ -265,3 +265,30 @@ async fn a_broken_paligemma_checkpoint_fails_to_start_with_the_file_named() {
     };
     assert!(err.contains("rth.json"), "{err}");
 }
+
+#[test]
+fn the_binary_exits_2_with_one_line_naming_the_missing_file() {
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(fixture()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.file_name().unwrap() != "model.safetensors" {
+            std::fs::copy(&path, dir.path().join(path.file_name().unwrap())).unwrap();
+        }
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rth-server"))
+        .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
+        .arg("--checkpoint")
+        .arg(dir.path())
+        .arg("--corrections")
+        .arg(dir.path().join("c.rthc"))
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(
+        last.starts_with("rth-server: ") && last.contains("model.safetensors"),
+        "{stderr}"
+    );
+}

@@ -92,6 +92,7 @@ pub fn load_policy(dir: &Path, dtype: DType, device: &Device) -> Result<Policy> 
         state_names: vec![],
         vocab_size,
         training_run: None,
+        openvla_normalization: rth.normalization.clone(),
     };
     Policy::with_backend(
         policy_config,

@@ -374,6 +374,65 @@ impl ImagePreprocessing {
     }
 }
 
+/// OpenVLA's action decoding: bin b (token `V − 1 − b`) is the centre of
+/// interval `min(b, 254)` of 256 edges spread over [−1, 1], then un-normalized
+/// per dimension by the dataset's 1st and 99th percentiles,
+/// `0.5 (c + 1)(q99 − q01) + q01`, where `mask` is true (all by default; OpenVLA
+/// leaves the gripper unnormalized).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OpenVlaNormalization {
+    pub q01: Vec<f32>,
+    pub q99: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask: Option<Vec<bool>>,
+}
+
+impl OpenVlaNormalization {
+    pub fn validate(&self, dims: usize) -> Result<()> {
+        if self.q01.len() != dims || self.q99.len() != dims {
+            return Err(bad(
+                RTH_FILE,
+                format!(
+                    "normalization.q01 and q99 need {dims} values (one per action dimension), have {} and {}",
+                    self.q01.len(),
+                    self.q99.len()
+                ),
+            ));
+        }
+        if let Some(i) = (0..dims).find(|&i| {
+            !(self.q01[i].is_finite() && self.q99[i].is_finite() && self.q01[i] <= self.q99[i])
+        }) {
+            return Err(bad(
+                RTH_FILE,
+                format!("normalization: dimension {i} needs finite q01 <= q99"),
+            ));
+        }
+        if self.mask.as_ref().is_some_and(|m| m.len() != dims) {
+            return Err(bad(
+                RTH_FILE,
+                format!("normalization.mask needs {dims} values"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The action of one bin per dimension.
+    pub fn decode(&self, bins: &[u32]) -> Vec<f32> {
+        bins.iter()
+            .enumerate()
+            .map(|(i, &b)| {
+                let centre = -1.0 + (2 * b.min(254) + 1) as f32 / 255.0;
+                if self.mask.as_ref().is_none_or(|m| m[i]) {
+                    0.5 * (centre + 1.0) * (self.q99[i] - self.q01[i]) + self.q01[i]
+                } else {
+                    centre
+                }
+            })
+            .collect()
+    }
+}
+
 /// `rth.json`: what serving a fine-tuned PaliGemma as an RT-H policy needs
 /// beyond Hugging Face's files.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -396,6 +455,10 @@ pub struct RthJson {
     /// Longest prompt, in tokens, after `<bos>` and before "\n" (default 256).
     #[serde(default = "default_max_prompt_tokens")]
     pub max_prompt_tokens: usize,
+    /// OpenVLA's `q01`/`q99` (its `norm_stats` or `dataset_statistics.json`),
+    /// with `"action_tokens": "openvla"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalization: Option<OpenVlaNormalization>,
     /// Robot state the model reads. PaliGemma reads none of its own, so only
     /// an empty list is accepted.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -445,6 +508,18 @@ impl RthJson {
                 ))
             }
             ActionTokens::Tokens(_) => {}
+        }
+        if let Some(norm) = &self.normalization {
+            if self.action_tokens != ActionTokens::Convention("openvla".into()) {
+                return Err(bad(
+                    RTH_FILE,
+                    "normalization (OpenVLA's q01/q99) needs \"action_tokens\": \"openvla\"",
+                ));
+            }
+            if self.action_space.bins != 256 {
+                return Err(bad(RTH_FILE, "normalization needs action_space.bins = 256"));
+            }
+            norm.validate(self.action_space.len())?;
         }
         let img = &self.image;
         if img.size == 0 || img.size > 4096 {
@@ -499,6 +574,38 @@ mod tests {
         assert_eq!(c.vision.image_tokens(), 256);
         assert_eq!(c.image_token_id, 257152);
         assert!(c.tie_word_embeddings);
+    }
+
+    #[test]
+    fn openvla_bins_decode_to_its_bin_centres_and_percentiles() {
+        let norm = OpenVlaNormalization {
+            q01: vec![-0.5, 0.0],
+            q99: vec![0.5, 2.0],
+            mask: Some(vec![true, false]),
+        };
+        norm.validate(2).unwrap();
+        let first = norm.decode(&[0, 0]);
+        assert!(
+            (first[0] - (0.5 * (1.0 / 255.0) - 0.5)).abs() < 1e-6,
+            "{first:?}"
+        );
+        assert!(
+            (first[1] - (-1.0 + 1.0 / 255.0)).abs() < 1e-6,
+            "unnormalized"
+        );
+        // Bins 254 and 255 share OpenVLA's last centre.
+        assert_eq!(norm.decode(&[254, 254]), norm.decode(&[255, 255]));
+        assert!(norm.validate(3).unwrap_err().to_string().contains("q01"));
+        let inverted = OpenVlaNormalization {
+            q01: vec![1.0],
+            q99: vec![0.0],
+            mask: None,
+        };
+        assert!(inverted
+            .validate(1)
+            .unwrap_err()
+            .to_string()
+            .contains("dimension 0"));
     }
 
     #[test]

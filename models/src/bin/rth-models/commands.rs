@@ -182,10 +182,18 @@ pub fn train(args: TrainArgs) -> Result<()> {
 }
 
 /// Loads any checkpoint directory, its weights in `dtype` (f32, bf16, f16).
+/// A checkpoint that does not load ends the command with one line naming
+/// what is wrong and exit status 2.
 pub fn load(dir: &Path, dtype: &str) -> Result<Policy> {
-    let dtype = rth_models::paligemma::parse_dtype(dtype)?;
-    load_policy_dir_as(dir, dtype, &Device::Cpu)
-        .with_context(|| format!("loading {}", dir.display()))
+    let loaded = rth_models::paligemma::parse_dtype(dtype)
+        .and_then(|dtype| load_policy_dir_as(dir, dtype, &Device::Cpu));
+    match loaded {
+        Ok(policy) => Ok(policy),
+        Err(e) => {
+            eprintln!("rth-models: loading {}: {e}", dir.display());
+            std::process::exit(2);
+        }
+    }
 }
 
 /// `rth-models info`: a tabletop `config.json` as it is; for PaliGemma the
