@@ -47,6 +47,32 @@ pub struct PrefillItem<'a> {
     pub prompt: &'a [u32],
 }
 
+/// Checks the rows a batch is asked to keep (an index may repeat).
+pub(crate) fn check_rows(indices: &[usize], rows: usize) -> Result<()> {
+    match indices.iter().find(|&&i| i >= rows) {
+        Some(&bad) => Err(ModelError::InvalidPrompt(format!(
+            "row {bad} is not in a batch of {rows}"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// Checks one decode step's input: a token per row, each in the vocabulary.
+pub(crate) fn check_step_tokens(tokens: &[u32], rows: usize, vocab: usize) -> Result<()> {
+    if tokens.len() != rows || rows == 0 {
+        return Err(ModelError::InvalidPrompt(format!(
+            "decode step got {} tokens for a batch of {rows}",
+            tokens.len()
+        )));
+    }
+    match tokens.iter().find(|&&t| t as usize >= vocab) {
+        Some(&t) => Err(ModelError::InvalidPrompt(format!(
+            "token id {t} is outside the vocabulary"
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn mixed() -> ModelError {
     ModelError::InvalidPrompt("a state of one model family was given to another".into())
 }

@@ -264,6 +264,31 @@ impl Gemma {
         probs.matmul(v)?.reshape((b, heads, t, hd))
     }
 
+    /// A layer's queries, keys (both rotated) and values, `[B, heads, T, hd]`.
+    fn project(
+        &self,
+        layer: &Layer,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+    ) -> CResult<(Tensor, Tensor, Tensor)> {
+        let h = layer.input_norm.forward(x)?;
+        let rotated = |proj: &HfLinear, heads: usize| {
+            candle_nn::rotary_emb::rope(&self.heads(&proj.forward(&h)?, heads)?, cos, sin)
+        };
+        Ok((
+            rotated(&layer.q, self.cfg.num_attention_heads)?,
+            rotated(&layer.k, self.cfg.num_key_value_heads)?,
+            self.heads(&layer.v.forward(&h)?, self.cfg.num_key_value_heads)?,
+        ))
+    }
+
+    /// The attention output `a` into the residual stream, then the MLP.
+    fn finish_layer(layer: &Layer, x: &Tensor, a: &Tensor) -> CResult<Tensor> {
+        let x = (x + layer.o.forward(&Self::merge(a)?)?)?;
+        &x + layer.mlp.forward(&layer.post_attention_norm.forward(&x)?)?
+    }
+
     fn merge(x: &Tensor) -> CResult<Tensor> {
         let (b, h, t, d) = x.dims4()?;
         x.transpose(1, 2)?.contiguous()?.reshape((b, t, h * d))
@@ -306,26 +331,14 @@ impl Gemma {
             .collect();
         let mut x = x.clone();
         for layer in &self.layers {
-            let h = layer.input_norm.forward(&x)?;
-            let q = candle_nn::rotary_emb::rope(
-                &self.heads(&layer.q.forward(&h)?, self.cfg.num_attention_heads)?,
-                &cos,
-                &sin,
-            )?;
-            let k = candle_nn::rotary_emb::rope(
-                &self.heads(&layer.k.forward(&h)?, self.cfg.num_key_value_heads)?,
-                &cos,
-                &sin,
-            )?;
-            let v = self.heads(&layer.v.forward(&h)?, self.cfg.num_key_value_heads)?;
+            let (q, k, v) = self.project(layer, &x, &cos, &sin)?;
             for (r, cache) in caches.iter_mut().enumerate() {
                 let own = |t: &Tensor| t.narrow(0, r, 1)?.narrow(2, 0, cache.len)?.contiguous();
                 cache.keys.push(own(&k)?);
                 cache.values.push(own(&v)?);
             }
             let a = self.attend(&q, &k, &v, Some(&mask))?;
-            x = (x + layer.o.forward(&Self::merge(&a)?)?)?;
-            x = (&x + layer.mlp.forward(&layer.post_attention_norm.forward(&x)?)?)?;
+            x = Self::finish_layer(layer, &x, &a)?;
         }
         let last = lens
             .iter()
@@ -363,18 +376,7 @@ impl Gemma {
             .collect();
         let mut x = self.embed_tokens(tokens)?;
         for (li, layer) in self.layers.iter().enumerate() {
-            let h = layer.input_norm.forward(&x)?;
-            let q = candle_nn::rotary_emb::rope(
-                &self.heads(&layer.q.forward(&h)?, self.cfg.num_attention_heads)?,
-                &cos,
-                &sin,
-            )?;
-            let k = candle_nn::rotary_emb::rope(
-                &self.heads(&layer.k.forward(&h)?, self.cfg.num_key_value_heads)?,
-                &cos,
-                &sin,
-            )?;
-            let v = self.heads(&layer.v.forward(&h)?, self.cfg.num_key_value_heads)?;
+            let (q, k, v) = self.project(layer, &x, &cos, &sin)?;
             let mut rows = Vec::with_capacity(b);
             for (r, cache) in caches.iter().enumerate() {
                 let keys = Tensor::cat(&[&cache.keys[li], &k.narrow(0, r, 1)?], 2)?;
@@ -389,8 +391,7 @@ impl Gemma {
                 out[r].values.push(values);
             }
             let a = Tensor::cat(&rows, 0)?;
-            x = (x + layer.o.forward(&Self::merge(&a)?)?)?;
-            x = (&x + layer.mlp.forward(&layer.post_attention_norm.forward(&x)?)?)?;
+            x = Self::finish_layer(layer, &x, &a)?;
         }
         Ok((self.logits(&x)?, out))
     }

@@ -79,12 +79,7 @@ impl DecodeBatch {
 
     /// Keeps the rows at `indices`, in that order; an index may repeat.
     pub fn retain(&mut self, indices: &[usize]) -> Result<()> {
-        if let Some(&bad) = indices.iter().find(|&&i| i >= self.rows.len()) {
-            return Err(ModelError::InvalidPrompt(format!(
-                "row {bad} is not in a batch of {}",
-                self.rows.len()
-            )));
-        }
+        crate::backend::check_rows(indices, self.rows.len())?;
         self.rows = indices
             .iter()
             .map(|&i| Row {
@@ -328,21 +323,7 @@ impl PaliGemma {
     /// input, the start token, is the "\n" the prefix already ended with); every
     /// other row is fed its token. Returns logits `[B, vocab]`.
     pub fn decode_step(&self, batch: &mut DecodeBatch, tokens: &[u32]) -> Result<Tensor> {
-        if tokens.len() != batch.len() || batch.is_empty() {
-            return Err(ModelError::InvalidPrompt(format!(
-                "decode step got {} tokens for a batch of {}",
-                tokens.len(),
-                batch.len()
-            )));
-        }
-        if let Some(&t) = tokens
-            .iter()
-            .find(|&&t| t as usize >= self.config.text.vocab_size)
-        {
-            return Err(ModelError::InvalidPrompt(format!(
-                "token id {t} is outside the vocabulary"
-            )));
-        }
+        crate::backend::check_step_tokens(tokens, batch.len(), self.config.text.vocab_size)?;
         if (0..batch.len()).any(|i| batch.position(i) >= self.max_decode_len) {
             return Err(ModelError::InvalidPrompt(format!(
                 "a sequence reached the {} positions a query may generate",

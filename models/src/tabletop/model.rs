@@ -267,12 +267,7 @@ impl DecodeBatch {
     /// Keeps the rows at `indices`, in that order; an index may repeat (beam
     /// search forks a row that way). Columns no remaining row can see are dropped.
     pub fn retain(&mut self, indices: &[usize]) -> Result<()> {
-        if let Some(&bad) = indices.iter().find(|&&i| i >= self.rows.len()) {
-            return Err(ModelError::InvalidPrompt(format!(
-                "row {bad} is not in a batch of {}",
-                self.rows.len()
-            )));
-        }
+        crate::backend::check_rows(indices, self.rows.len())?;
         let stacked_all = self.stacked_rows() == self.rows.len();
         let rows: Vec<DecodeRow> = indices
             .iter()
@@ -917,13 +912,7 @@ impl RthModel {
 
     /// Feeds one token to every row of the batch; returns logits `[B, vocab]`.
     pub fn decode_step(&self, batch: &mut DecodeBatch, tokens: &[u32]) -> Result<Tensor> {
-        if tokens.len() != batch.len() || batch.is_empty() {
-            return Err(ModelError::InvalidPrompt(format!(
-                "decode step got {} tokens for a batch of {}",
-                tokens.len(),
-                batch.len()
-            )));
-        }
+        crate::backend::check_step_tokens(tokens, batch.len(), self.cfg.vocab_size)?;
         if let Some(r) = batch
             .rows
             .iter()
@@ -932,11 +921,6 @@ impl RthModel {
             return Err(ModelError::InvalidPrompt(format!(
                 "a sequence reached the decoder's {} positions (at {})",
                 self.cfg.max_decode_len, r.position
-            )));
-        }
-        if let Some(&t) = tokens.iter().find(|&&t| t as usize >= self.cfg.vocab_size) {
-            return Err(ModelError::InvalidPrompt(format!(
-                "token id {t} is outside the vocabulary"
             )));
         }
         let b = batch.len();
