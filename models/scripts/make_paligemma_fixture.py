@@ -3,7 +3,7 @@
 
 The checkpoint is an UNTRAINED, randomly initialized PaliGemma (SigLIP + Gemma) in
 Hugging Face's files, made by PyPI `transformers` on CPU, plus a tiny `tokenizer.json`
-made by PyPI `tokenizers` (a byte-level-free BPE over the prompt and motion words,
+made by PyPI `tokenizers` (a SentencePiece-style BPE over the prompt and motion words,
 `<bos>`/`<eos>`, `<image>`, "\\n" and 256 action tokens at the end of the
 vocabulary, OpenVLA's convention) and rth's `rth.json`. `expected.json` holds, per
 image and query, the prompt ids, the first generated step's logits and the tokens of

@@ -77,15 +77,6 @@ fn mixed() -> ModelError {
     ModelError::InvalidPrompt("a state of one model family was given to another".into())
 }
 
-impl PrefilledQuery {
-    pub fn prompt_len(&self) -> usize {
-        match self {
-            PrefilledQuery::Tabletop(q) => q.prompt_len,
-            PrefilledQuery::PaliGemma(q) => q.prompt_len,
-        }
-    }
-}
-
 impl DecodeBatch {
     pub fn len(&self) -> usize {
         match self {
@@ -96,14 +87,6 @@ impl DecodeBatch {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
-    }
-
-    /// Tokens row `i` has been fed so far.
-    pub fn position(&self, row: usize) -> usize {
-        match self {
-            DecodeBatch::Tabletop(b) => b.position(row),
-            DecodeBatch::PaliGemma(b) => b.position(row),
-        }
     }
 
     /// Adds a freshly prefilled query as the last row; returns its index.

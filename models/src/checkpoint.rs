@@ -218,7 +218,6 @@ pub fn load_with_kernels(
         )));
     }
     let parameters = tracked.tensors.values().map(|t| t.elem_count()).sum();
-    drop(used);
     Policy::new(config, tokenizer, model, parameters)
 }
 

@@ -189,7 +189,7 @@ fn a_frame_runs_the_vision_tower_once_for_both_queries() {
     let img = image(&policy, "image0.png");
     let motion = policy.motion_prompt("pick the red cube").unwrap();
     let action = policy.action_prompt("pick the red cube", "stop").unwrap();
-    policy
+    let queries = policy
         .model
         .prefill(&[
             PrefillItem {
@@ -205,6 +205,12 @@ fn a_frame_runs_the_vision_tower_once_for_both_queries() {
     let work = policy.model.stats() - before;
     assert_eq!(work.vit_frames, 1);
     assert_eq!(work.prefill_queries, 2);
+    // Each query runs its whole prompt, over the one set of image features.
+    assert_eq!(work.prefill_tokens as usize, motion.len() + action.len());
+    let [PrefilledQuery::PaliGemma(a), PrefilledQuery::PaliGemma(b)] = &queries[..] else {
+        panic!("two PaliGemma queries");
+    };
+    assert!(Arc::ptr_eq(&a.image, &b.image));
 }
 
 #[test]
