@@ -31,13 +31,18 @@ if [ ! -x .venv/bin/python ]; then
 fi
 echo "== pip install client/python[test] loadtest[test] deploy/requirements-test.txt"
 .venv/bin/pip install -q --disable-pip-version-check -e "client/python[test]" -e "loadtest[test]" -r deploy/requirements-test.txt
-# openpi-client pins numpy < 2: its interop tests get a virtual environment of their own.
-if [ ! -x .venv-openpi/bin/python ]; then
-  echo "== python3 -m venv .venv-openpi"
-  python3 -m venv .venv-openpi
-fi
+# openpi-client pins numpy < 2: its interop tests get virtual environments of their own,
+# one with its first release (0.1.1) and one with its latest.
+for venv in .venv-openpi .venv-openpi-latest; do
+  if [ ! -x $venv/bin/python ]; then
+    echo "== python3 -m venv $venv"
+    python3 -m venv $venv
+  fi
+done
 echo "== pip install client/python client/python/tests-openpi/requirements.txt (.venv-openpi)"
 .venv-openpi/bin/pip install -q --disable-pip-version-check -e client/python -r client/python/tests-openpi/requirements.txt
+echo "== pip install --upgrade client/python client/python/tests-openpi/requirements-latest.txt (.venv-openpi-latest)"
+.venv-openpi-latest/bin/pip install -q --disable-pip-version-check --upgrade -e client/python -r client/python/tests-openpi/requirements-latest.txt
 
 # Each stage prints how long it took, so a slow stage is easy to spot.
 stage() {
@@ -53,4 +58,5 @@ stage "cargo clippy" cargo clippy --workspace --all-targets -- -D warnings
 # package's binaries for its integration tests), which the Python tests run.
 stage "cargo test" cargo test --workspace
 stage "pytest" env MUJOCO_GL=egl .venv/bin/python -m pytest -q client/python/tests loadtest/tests deploy/tests
-stage "pytest (openpi-client)" env MUJOCO_GL=egl .venv-openpi/bin/python -m pytest -q client/python/tests-openpi
+stage "pytest (openpi-client 0.1.1)" env MUJOCO_GL=egl .venv-openpi/bin/python -m pytest -q client/python/tests-openpi
+stage "pytest (openpi-client latest)" env MUJOCO_GL=egl .venv-openpi-latest/bin/python -m pytest -q client/python/tests-openpi

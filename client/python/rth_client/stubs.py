@@ -1,6 +1,8 @@
-"""gRPC stubs for rth/v1/policy.proto, generated with grpc_tools from the
-repository's proto/ on first use (never edited by hand, never committed) into
-a cache directory keyed by the proto's hash."""
+"""gRPC stubs for rth/v1/policy.proto, generated with grpc_tools on first use
+(never edited by hand, never committed) into a cache directory keyed by the
+proto's hash. The proto ships inside the package (rth_client/proto, a link to
+the repository's proto/ that a wheel build copies), so an installed wheel needs
+no checkout."""
 
 from __future__ import annotations
 
@@ -10,20 +12,18 @@ import os
 import sys
 from pathlib import Path
 
-from .binaries import repo_root
-
 PROTO = Path("rth/v1/policy.proto")
+PACKAGED_PROTO = Path(__file__).resolve().parent / "proto"
 
 
 def proto_root() -> Path:
-    """The directory holding rth/v1/policy.proto: $RTH_PROTO_DIR, or the repository's proto/."""
+    """The directory holding rth/v1/policy.proto: $RTH_PROTO_DIR, else the package's own copy."""
     env = os.environ.get("RTH_PROTO_DIR")
-    candidates = [Path(env)] if env else []
-    candidates.append(repo_root() / "proto")
-    for c in candidates:
-        if (c / PROTO).is_file():
-            return c
-    raise FileNotFoundError(f"cannot find {PROTO}; set RTH_PROTO_DIR to the repository's proto/ directory")
+    root = Path(env) if env else PACKAGED_PROTO
+    if not (root / PROTO).is_file():
+        where = f"RTH_PROTO_DIR={env}" if env else f"the rth_client package ({root})"
+        raise FileNotFoundError(f"cannot find {PROTO} in {where}; set RTH_PROTO_DIR to a directory holding it (the repository's proto/)")
+    return root
 
 
 def load():

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from .binaries import repo_root
+from .binaries import find_binary
 
 
 def free_port() -> int:
@@ -19,11 +18,8 @@ def free_port() -> int:
 
 
 def server_binary() -> Path:
-    """$RTH_SERVER_BIN, else the repository's debug build (what test.sh builds)."""
-    binary = Path(os.environ.get("RTH_SERVER_BIN", repo_root() / "target" / "debug" / "rth-server"))
-    if not binary.is_file():
-        raise FileNotFoundError(f"{binary} is missing: build it with `cargo build --workspace --bins` (or run ./test.sh, whose cargo test builds it)")
-    return binary
+    """$RTH_SERVER_BIN, else the checkout's debug build (what test.sh builds)."""
+    return find_binary("rth-server", "RTH_SERVER_BIN", profiles=("debug",), search_path=False)
 
 
 def write_test_pki(directory: Path) -> Path:

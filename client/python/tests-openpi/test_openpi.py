@@ -218,10 +218,10 @@ def test_api_keys_as_openpi_sends_them(tmp_path, frame):
 def test_a_checkpoint_that_reads_the_robot_state_gets_observation_state(tmp_path, frame):
     import subprocess
 
-    from rth_client.binaries import repo_root
+    from rth_client.binaries import find_binary
     from rth_client.dataset import STATE_NAMES
 
-    rth_models = repo_root() / "target" / "debug" / "rth-models"
+    rth_models = find_binary("rth-models", "RTH_MODELS_BIN", profiles=("debug",), search_path=False)
     checkpoint = tmp_path / "reads-state"
     subprocess.run([str(rth_models), "init", "--out", str(checkpoint), "--state-names", ",".join(STATE_NAMES)], check=True, capture_output=True)
     port = free_port()
@@ -233,7 +233,7 @@ def test_a_checkpoint_that_reads_the_robot_state_gets_observation_state(tmp_path
         out = policy.infer({"observation/image": frame, "observation/state": np.array([0, 0, 0.25, 0, -1], np.float32), "prompt": TASK})
         assert out["actions"].shape == (1, 8)
         with raw_connection(server) as ws:
-            for state, expected in [(None, "state: is missing"), (np.zeros(3), "state: has 3 values"), (np.zeros(5, np.int64), "float32 or float64")]:
+            for state, expected in [(None, 'state: is missing: the model reads the robot state (hand_x, hand_y, hand_z, hand_yaw, gripper); send it under "observation/state" as 5 numbers'), (np.zeros(3), "state: has 3 values"), (np.zeros(5, np.int64), "float32 or float64")]:
                 obs = {"observation/image": frame, "prompt": TASK}
                 if state is not None:
                     obs["observation/state"] = state

@@ -74,9 +74,9 @@ def test_grpcurl_and_curl_as_the_readme_shows(server, pki):
 
 
 def test_the_rust_cli_connects_over_tls(server, pki):
-    from rth_client.binaries import repo_root
+    from rth_client.binaries import find_binary
 
-    cli = repo_root() / "target" / "debug" / "rth-client"
+    cli = find_binary("rth-client", "RTH_CLIENT_BIN", profiles=("debug",), search_path=False)
     out = subprocess.run([str(cli), "--server", f"https://127.0.0.1:{grpc_port(server)}", "--tls-ca", str(pki / "ca.pem"), "model"], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["trained"] is True

@@ -139,6 +139,9 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         state,
         operator_action: vec![],
     };
+    if raw.state.is_empty() && s.app.policy.reads_state() {
+        return Err(missing_state(&s.app.policy, &s.config.keys.state));
+    }
     check_deadline(&s.app, s.app.default_deadline)?;
     let valid = validate_step(&s.app.policy, raw).await?;
     let outcome = run_step(&s.app, valid, received, s.app.default_deadline).await?;
@@ -204,6 +207,22 @@ async fn connection_loop(s: &OpenpiState, mut socket: WebSocket, session_id: &st
             break;
         }
     }
+}
+
+/// The error for an observation without the robot state the model reads,
+/// with the key and a numpy example an openpi client can paste.
+fn missing_state(policy: &rth_models::Policy, state_keys: &[String]) -> ServeError {
+    let names = &policy.config.state_names;
+    let key = state_keys.first().map_or("observation/state", String::as_str);
+    ServeError::invalid(
+        "state",
+        format!(
+            "is missing: the model reads the robot state ({}); send it under \"{key}\" as {} numbers in that order, e.g. \"{key}\": np.array([{}], np.float32)",
+            names.join(", "),
+            names.len(),
+            vec!["0.0"; names.len()].join(", ")
+        ),
+    )
 }
 
 /// An error as openpi clients expect one: a text frame.
