@@ -1,21 +1,27 @@
-//! Rewrites the statuses tonic gives malformed requests before the service
-//! sees them, so clients get the code their mistake deserves, and counts
-//! them in `rth_errors_total` with the service's own errors:
+//! Answers the gRPC protocol errors that tonic reports as `INTERNAL` (or
+//! not at all) with the code the client's mistake deserves, before the
+//! service sees the request, and counts them in `rth_errors_total` with the
+//! service's own errors:
 //!
+//! - a request whose content type is not `application/grpc…` gets HTTP 415,
+//!   as the gRPC HTTP/2 protocol asks of servers (tonic would try to read it
+//!   as gRPC frames and answer `INTERNAL`);
 //! - a request that does not decode (garbage or truncated protobuf, a
 //!   non-UTF-8 string, a wrong wire type) comes from tonic as `INTERNAL`;
 //!   it becomes `INVALID_ARGUMENT` with prost's message, which names the field;
+//! - a message whose compressed flag is set while the request names no
+//!   `grpc-encoding`, or whose flag byte is neither 0 nor 1, comes as
+//!   `INTERNAL` (gRPC's compression spec says so); it is the client's
+//!   mistake, so it becomes `INVALID_ARGUMENT` naming the flag;
 //! - a message over `--max-body-bytes` comes as `OUT_OF_RANGE`; it becomes
 //!   `RESOURCE_EXHAUSTED` (what the gRPC spec asks of servers) naming the flag.
 //!
-//! Left as tonic answers them: a compressed-flag without `grpc-encoding`
-//! (`INTERNAL`, as the gRPC compression spec requires) and an unknown
-//! method (`UNIMPLEMENTED`).
+//! An unknown method stays tonic's `UNIMPLEMENTED`.
 
 use std::pin::Pin;
 use std::task::{Context, Poll};
 
-use axum::http::{HeaderMap, Request, Response};
+use axum::http::{header, HeaderMap, HeaderValue, Request, Response, StatusCode};
 use http_body::Frame;
 use tonic::Code;
 
@@ -42,6 +48,7 @@ impl<S, ReqBody, ResBody> tower::Service<Request<ReqBody>> for GrpcErrorMapping<
 where
     S: tower::Service<Request<ReqBody>, Response = Response<ResBody>>,
     S::Future: Send + 'static,
+    ResBody: Default,
 {
     type Response = Response<RemappedTrailers<ResBody>>;
     type Error = S::Error;
@@ -53,6 +60,10 @@ where
     }
 
     fn call(&mut self, request: Request<ReqBody>) -> Self::Future {
+        if !is_grpc(request.headers()) {
+            metrics::counter!(ERRORS, "code" => "unsupported_media_type").increment(1);
+            return Box::pin(async { Ok(unsupported_media_type()) });
+        }
         let response = self.inner.call(request);
         Box::pin(async move {
             let mut response = response.await?;
@@ -61,6 +72,33 @@ where
             Ok(response.map(|inner| RemappedTrailers { inner }))
         })
     }
+}
+
+/// Whether a request's content type is gRPC's (`application/grpc`,
+/// `application/grpc+proto`, …; the gRPC HTTP/2 protocol's test).
+fn is_grpc(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            let v = v.to_ascii_lowercase();
+            v == "application/grpc"
+                || v.starts_with("application/grpc+")
+                || v.starts_with("application/grpc;")
+        })
+}
+
+/// HTTP 415, the gRPC protocol's answer to a request that is not gRPC, so an
+/// HTTP client does not read a gRPC error's 200 as success.
+fn unsupported_media_type<B: Default>() -> Response<RemappedTrailers<B>> {
+    let mut response = Response::new(RemappedTrailers {
+        inner: B::default(),
+    });
+    *response.status_mut() = StatusCode::UNSUPPORTED_MEDIA_TYPE;
+    response
+        .headers_mut()
+        .insert(header::ACCEPT, HeaderValue::from_static("application/grpc"));
+    response
 }
 
 /// A response body whose trailers go through [`remap`].
@@ -111,6 +149,17 @@ fn remap(headers: &mut HeaderMap) {
             Code::InvalidArgument,
             message.replacen(UNDECODABLE, "request: not a valid protobuf message", 1),
         ),
+        Code::Internal if message.starts_with(BAD_COMPRESSED_FLAG) => (
+            Code::InvalidArgument,
+            "compressed_flag: the message's compressed flag is set but the request names no grpc-encoding; send it uncompressed (flag 0)".to_string(),
+        ),
+        Code::Internal if message.starts_with(INVALID_FLAG) => (
+            Code::InvalidArgument,
+            format!(
+                "compressed_flag: {} (is this a gRPC message?)",
+                message.trim_start_matches("protocol error: ")
+            ),
+        ),
         Code::OutOfRange if message.contains("decoded message length too large") => (
             Code::ResourceExhausted,
             format!("{message} (--max-body-bytes)"),
@@ -126,6 +175,9 @@ fn remap(headers: &mut HeaderMap) {
 }
 
 const UNDECODABLE: &str = "failed to decode Protobuf message";
+const BAD_COMPRESSED_FLAG: &str =
+    "protocol error: received message with compressed-flag but no grpc-encoding";
+const INVALID_FLAG: &str = "protocol error: received message with invalid compression flag";
 
 #[cfg(test)]
 mod tests {
@@ -170,6 +222,37 @@ mod tests {
         let (code, message) = status(&h);
         assert_eq!(code, Code::ResourceExhausted);
         assert!(message.ends_with("(--max-body-bytes)"), "{message}");
+    }
+
+    #[test]
+    fn bad_compressed_flags_become_invalid_argument_naming_the_flag() {
+        for message in [
+            "protocol error: received message with compressed-flag but no grpc-encoding was specified",
+            "protocol error: received message with invalid compression flag: 123 (valid flags are 0 and 1), while sending request",
+        ] {
+            let mut h = headers(Code::Internal, message);
+            remap(&mut h);
+            let (code, message) = status(&h);
+            assert_eq!(code, Code::InvalidArgument);
+            assert!(message.starts_with("compressed_flag: "), "{message}");
+        }
+    }
+
+    #[test]
+    fn only_grpc_content_types_are_grpc() {
+        for (value, grpc) in [
+            ("application/grpc", true),
+            ("application/grpc+proto", true),
+            ("Application/GRPC", true),
+            ("application/json", false),
+            ("application/grpc-web", false),
+            ("application/grpcx", false),
+        ] {
+            let mut h = HeaderMap::new();
+            h.insert(header::CONTENT_TYPE, HeaderValue::from_static(value));
+            assert_eq!(is_grpc(&h), grpc, "{value}");
+        }
+        assert!(!is_grpc(&HeaderMap::new()));
     }
 
     #[test]

@@ -99,3 +99,32 @@ def test_grpc_protocol_errors_name_the_problem_and_are_counted(tmp_path):
         assert error_count(client.http_url, "invalid_argument") - before == 7
         assert error_count(client.http_url, "resource_exhausted") >= 1
         client.model_info()
+
+
+def raw_grpc_post(target: str, content_type: str, body: bytes, tmp_path: Path) -> tuple[str, dict]:
+    """A POST to Policy/Step over h2c by curl, bypassing every gRPC library:
+    the HTTP status line and the response's headers and trailers."""
+    payload = tmp_path / "body.bin"
+    payload.write_bytes(body)
+    cmd = ["curl", "-s", "--http2-prior-knowledge", "-H", f"content-type: {content_type}", "-H", "te: trailers", "--data-binary", f"@{payload}", f"http://{target}/rth.v1.Policy/Step", "-D", "-", "-o", os.devnull]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=30, check=True).stdout
+    lines = [line.strip() for line in out.splitlines() if line.strip()]
+    fields = dict(line.split(": ", 1) for line in lines[1:] if ": " in line)
+    return lines[0], fields
+
+
+def test_grpc_protocol_violations_are_the_clients_fault_not_internal(tmp_path):
+    with running_server(tmp_path) as client:
+        before = {code: error_count(client.http_url, code) for code in ("invalid_argument", "unsupported_media_type", "internal")}
+        # The compressed flag (first byte 1) on a request that names no grpc-encoding.
+        status, fields = raw_grpc_post(client.target, "application/grpc", b"\x01\x00\x00\x00\x02\x1a\x00", tmp_path)
+        assert status == "HTTP/2 200" and fields["grpc-status"] == "3", fields
+        assert fields["grpc-message"].startswith("compressed_flag:"), fields
+        # JSON to a gRPC method: HTTP 415, as the gRPC HTTP/2 protocol asks.
+        status, _ = raw_grpc_post(client.target, "application/json", b'{"task": "pick the red cube"}', tmp_path)
+        assert status == "HTTP/2 415", status
+        after = {code: error_count(client.http_url, code) for code in before}
+        assert after["invalid_argument"] - before["invalid_argument"] == 1
+        assert after["unsupported_media_type"] - before["unsupported_media_type"] == 1
+        assert after["internal"] == before["internal"]
+        client.model_info()

@@ -213,7 +213,9 @@ async fn connection_loop(s: &OpenpiState, mut socket: WebSocket, session_id: &st
 /// with the key and a numpy example an openpi client can paste.
 fn missing_state(policy: &rth_models::Policy, state_keys: &[String]) -> ServeError {
     let names = &policy.config.state_names;
-    let key = state_keys.first().map_or("observation/state", String::as_str);
+    let key = state_keys
+        .first()
+        .map_or("observation/state", String::as_str);
     ServeError::invalid(
         "state",
         format!(
