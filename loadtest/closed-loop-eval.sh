@@ -20,7 +20,7 @@ start flat 50362 8362 --checkpoint models/checkpoints/rth-tabletop-flat
 run() { # name server mode [rth-eval flags...]
   local name=$1 server=$2 mode=$3; shift 3
   echo "== $name"
-  .venv/bin/rth-eval --server "$server" --mode "$mode" --episodes "$EPISODES" --json "$OUT/$name.json" "$@" | tee "$OUT/$name.md"
+  .venv/bin/rth-eval --server "$server" --mode "$mode" --episodes "$EPISODES" --json "$OUT/$name.json.gz" "$@" | tee "$OUT/$name.md"
 }
 
 run rth-async 127.0.0.1:50361 async

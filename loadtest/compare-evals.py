@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
 """One markdown table from several `rth-eval --json` reports: successes per task,
 the total with its 95 % Wilson interval, and for runs with an operator the
-interventions and steered steps per episode.
+interventions and steered steps per episode. Reports may be gzip-compressed
+(`.json.gz`, as loadtest/results/ keeps them).
 
-    .venv/bin/python loadtest/compare-evals.py NAME=REPORT.json [NAME=REPORT.json ...]
+    .venv/bin/python loadtest/compare-evals.py NAME=REPORT.json[.gz] [NAME=REPORT.json[.gz] ...]
 """
 
-import json
 import sys
 
-from rth_client.evaluate import wilson_interval
+from rth_client.evaluate import read_report, wilson_interval
 from rth_client.sim import TASKS
 
 
@@ -37,8 +37,7 @@ def main(argv: list[str]) -> int:
     print("|---|" + "---:|" * len(TASKS) + "---:|---|---:|")
     for arg in argv:
         name, path = arg.split("=", 1)
-        with open(path) as f:
-            print(row(name, json.load(f)))
+        print(row(name, read_report(path)))
     return 0
 
 

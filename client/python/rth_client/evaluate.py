@@ -25,6 +25,7 @@ per episode, and each episode's outcome is reported to the server.
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import os
@@ -119,6 +120,21 @@ def markdown(label: str, rows: list[dict]) -> str:
 
 
 @friendly_errors
+def write_report(path, report: dict) -> None:
+    """Writes an `rth-eval` report as JSON, gzip-compressed when `path` ends in `.gz`
+    (per-episode reports are large; the repository keeps them compressed)."""
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "wt") as f:
+        json.dump(report, f, indent=1)
+
+
+def read_report(path) -> dict:
+    """Reads what `write_report` wrote, `.json` or `.json.gz`."""
+    opener = gzip.open if str(path).endswith(".gz") else open
+    with opener(path, "rt") as f:
+        return json.load(f)
+
+
 def main(argv=None) -> int:
     ap = parser("Closed-loop success rates of the served policy on the simulator's tasks.")
     add_server_args(ap)
@@ -129,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=80, help="steps at most per episode")
     add_operator_args(ap)
     ap.add_argument("--label", help="name of this run in the table (default: the checkpoint and mode)")
-    ap.add_argument("--json", help="write the summary and every episode here")
+    ap.add_argument("--json", help="write the summary and every episode here (gzip-compressed if it ends in .gz)")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be at least 1")
@@ -173,8 +189,7 @@ def main(argv=None) -> int:
     print()
     print(markdown(label, rows))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"label": label, "checkpoint": info.name, "trained": info.trained, "mode": args.mode, "seed": args.seed, "summary": rows, "episodes": episodes}, f, indent=1)
+        write_report(args.json, {"label": label, "checkpoint": info.name, "trained": info.trained, "mode": args.mode, "seed": args.seed, "summary": rows, "episodes": episodes})
     return 0
 
 

@@ -1,10 +1,13 @@
 """Closed-loop evaluation (`rth-eval`) and the scripted operator against the real server."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
-from rth_client.evaluate import main, wilson_interval
+from rth_client.evaluate import main, read_report, wilson_interval
 from rth_client.operator import ScriptedOperator
 from rth_client.run import run_episode
 from rth_client.sim import TabletopEnv
@@ -38,6 +41,18 @@ def test_rth_eval_writes_a_report(server, tmp_path, capsys):
     assert 0 < reaches[0] and reaches[-1] < 60
     assert row["reach_cm_median"] == pytest.approx((reaches[0] + reaches[1]) / 2)
     assert "| pick the red cube |" in capsys.readouterr().out
+
+
+def test_a_compressed_report_reads_back_and_compares(server, tmp_path):
+    out = tmp_path / "eval.json.gz"
+    assert main(["--server", server.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "3", "--json", str(out)]) == 0
+    assert out.read_bytes()[:2] == b"\x1f\x8b"
+    report = read_report(out)
+    assert report["summary"][0]["episodes"] == 1
+    compare = Path(__file__).resolve().parents[3] / "loadtest" / "compare-evals.py"
+    table = subprocess.run([sys.executable, str(compare), f"rth={out}"], capture_output=True, text=True, check=True).stdout
+    wins = report["summary"][0]["successes"]
+    assert f"| rth | {wins} |" in table, table
 
 
 def test_reach_is_the_closest_the_fingertips_come_to_the_task_object():
