@@ -119,7 +119,6 @@ def markdown(label: str, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-@friendly_errors
 def write_report(path, report: dict) -> None:
     """Writes an `rth-eval` report as JSON, gzip-compressed when `path` ends in `.gz`
     (per-episode reports are large; the repository keeps them compressed)."""
@@ -135,6 +134,7 @@ def read_report(path) -> dict:
         return json.load(f)
 
 
+@friendly_errors
 def main(argv=None) -> int:
     ap = parser("Closed-loop success rates of the served policy on the simulator's tasks.")
     add_server_args(ap)
