@@ -9,8 +9,10 @@ import os
 import re
 import shutil
 import signal
+import ssl
 import subprocess
 import time
+import urllib.request
 from pathlib import Path
 
 import grpc
@@ -18,9 +20,9 @@ import numpy as np
 import pytest
 import websockets.sync.client
 
-from rth_client.client import RthClient, pb
+from rth_client.client import RthClient, TlsFiles, pb
 from rth_client.sim import HOME_STATE, TabletopEnv
-from rth_client.testing import free_port, running_server
+from rth_client.testing import free_port, running_server, tls_server_args, write_test_pki
 
 DEPLOY = Path(__file__).resolve().parents[1]
 TASK = "pick the red cube"
@@ -42,13 +44,24 @@ def port(address: str) -> int:
     return int(address.rsplit(":", 1)[1])
 
 
-def nginx_config(work: Path, listen_grpc: int, listen_http: int, replicas) -> Path:
-    """deploy/nginx/rth.conf with loopback ports, inside a minimal nginx.conf."""
-    conf = (DEPLOY / "nginx" / "rth.conf").read_text()
-    conf = re.sub(r"server rth-(\d+):50051", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].target)}", conf)
-    conf = re.sub(r"server rth-(\d+):8080", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].http_url)}", conf)
-    conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{listen_grpc} http2;")
-    conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{listen_http};")
+def nginx_config(work: Path, listen_grpc: int, listen_http: int, replicas, pki: Path | None) -> Path:
+    """deploy/nginx as shipped (rth.conf, or rth-tls.conf with `pki`'s certificates),
+    with loopback ports and paths of `work`, inside a minimal nginx.conf."""
+    snippets = work / "rth"
+    snippets.mkdir()
+    for f in (DEPLOY / "nginx").glob("*.inc"):
+        text = f.read_text()
+        text = re.sub(r"server rth-(\d+):50051", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].target)}", text)
+        text = re.sub(r"server rth-(\d+):8080", lambda m: f"server 127.0.0.1:{port(replicas[int(m[1])].http_url)}", text)
+        (snippets / f.name).write_text(text)
+    conf = (DEPLOY / "nginx" / ("rth-tls.conf" if pki else "rth.conf")).read_text()
+    conf = conf.replace("include rth/", f"include {snippets}/")
+    conf = re.sub(r"listen 50051( ssl)? http2;", lambda m: f"listen 127.0.0.1:{listen_grpc}{m[1] or ''} http2;", conf)
+    conf = re.sub(r"listen 8080( ssl)?;", lambda m: f"listen 127.0.0.1:{listen_http}{m[1] or ''};", conf)
+    if pki:
+        conf = conf.replace("/etc/rth/tls/nginx.", f"{pki}/server.").replace("/etc/rth/tls/ca.pem", f"{pki}/ca.pem")
+    directives = "\n".join(line.split("#", 1)[0] for line in conf.splitlines())
+    assert "/etc/" not in directives and "rth-0:" not in (snippets / "upstreams.inc").read_text()
     (work / "rth.conf").write_text(conf)
     temp = " ".join(f"{k}_temp_path {work / k};" for k in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
     user = "user root;" if os.geteuid() == 0 else ""
@@ -75,19 +88,25 @@ def where(replicas, session_id: str) -> list[int]:
     return found
 
 
-def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
+@pytest.mark.parametrize("transport", ["plaintext", "tls"])
+def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path, transport):
+    """With "tls", clients reach nginx over TLS and nginx reaches the TLS replicas
+    over TLS (rth-tls.conf: grpcs://, https://, their certificates checked)."""
     nginx = nginx_binary()
     env = TabletopEnv()
     frame = env.reset(TASK, 0)
     env.close()
+    pki = write_test_pki(tmp_path) if transport == "tls" else None
+    tls = TlsFiles(pki / "ca.pem") if pki else None
+    server_args = tls_server_args(pki) if pki else ()
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    with running_server(tmp_path / "a") as a, running_server(tmp_path / "b") as b:
+    with running_server(tmp_path / "a", server_args, tls=tls) as a, running_server(tmp_path / "b", server_args, tls=tls) as b:
         replicas = [a, b]
         lb_grpc, lb_http = free_port(), free_port()
-        config = nginx_config(tmp_path, lb_grpc, lb_http, replicas)
+        config = nginx_config(tmp_path, lb_grpc, lb_http, replicas, pki)
         proxy = subprocess.Popen([nginx, "-c", str(config), "-e", str(tmp_path / "error.log")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-        robot = RthClient(f"127.0.0.1:{lb_grpc}")
+        robot = RthClient(f"127.0.0.1:{lb_grpc}", tls=tls)
         try:
             deadline = time.time() + 20
             while True:
@@ -100,9 +119,13 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path):
                     time.sleep(0.2)
             # openpi clients' websockets pass through nginx: the server's msgpack
             # metadata map arrives first.
-            with websockets.sync.client.connect(f"ws://127.0.0.1:{lb_http}/v1/openpi", max_size=None) as ws:
+            scheme, context = ("wss", ssl.create_default_context(cafile=str(pki / "ca.pem"))) if pki else ("ws", None)
+            with websockets.sync.client.connect(f"{scheme}://127.0.0.1:{lb_http}/v1/openpi", max_size=None, ssl=context) as ws:
                 hello = ws.recv(timeout=10)
                 assert isinstance(hello, bytes) and (0x80 <= hello[0] <= 0x8F or hello[0] == 0xDE)
+            # The HTTP API through nginx, as a probe or curl would reach it.
+            with urllib.request.urlopen(f"{'https' if pki else 'http'}://127.0.0.1:{lb_http}/readyz", timeout=10, context=context) as r:
+                assert r.read() == b"ready\n"
 
             for round_ in range(3):
                 for i, s in enumerate(SESSIONS):

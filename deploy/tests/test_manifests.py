@@ -68,3 +68,45 @@ def test_the_autoscaler_uses_a_metric_the_server_exports_and_the_adapter_serves(
 def test_the_example_secret_is_not_applied_with_the_directory():
     applied = [f.name for f in K8S.iterdir() if f.suffix in (".yaml", ".yml", ".json")]
     assert not any(yaml.safe_load((K8S / n).read_text())["kind"] == "Secret" for n in applied)
+
+
+# The merge keys kubectl's strategic merge uses for the lists the TLS patch touches.
+MERGE_KEYS = {"containers": "name", "env": "name", "volumes": "name", "volumeMounts": "mountPath"}
+
+
+def strategic_merge(base, patch, key=None):
+    """`patch` merged into `base` as `kubectl patch` merges a Deployment: maps key by
+    key, the lists above item by item on their merge key, anything else replaced."""
+    if isinstance(base, dict) and isinstance(patch, dict):
+        merged = dict(base)
+        for k, v in patch.items():
+            merged[k] = strategic_merge(base[k], v, k) if k in base else v
+        return merged
+    if isinstance(base, list) and key in MERGE_KEYS:
+        field = MERGE_KEYS[key]
+        merged = list(base)
+        for item in patch:
+            at = next((i for i, b in enumerate(merged) if b[field] == item[field]), None)
+            if at is None:
+                merged.append(item)
+            else:
+                merged[at] = strategic_merge(merged[at], item)
+        return merged
+    return patch
+
+
+def test_the_tls_patch_gives_a_valid_deployment_with_https_probes():
+    patch = yaml.safe_load((K8S / "tls" / "deployment-tls.patch.yaml").read_text())
+    deployment = strategic_merge(by_kind("Deployment"), patch)
+    kubernetes_validate.validate(deployment, VERSION, strict=True)
+    [container] = deployment["spec"]["template"]["spec"]["containers"]
+    for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
+        assert container[probe]["httpGet"]["scheme"] == "HTTPS", probe
+        assert container[probe]["periodSeconds"] == by_kind("Deployment")["spec"]["template"]["spec"]["containers"][0][probe]["periodSeconds"]
+    env = {e["name"]: e["value"] for e in container["env"]}
+    server_help = subprocess.run([str(server_binary()), "--help"], check=True, capture_output=True, text=True).stdout
+    assert {"RTH_TLS_CERT", "RTH_TLS_KEY", "RTH_AUTH_TOKENS_FILE"} <= set(env) <= set(re.findall(r"RTH_[A-Z_]+", server_help))
+    mounts = {m["name"]: m["mountPath"] for m in container["volumeMounts"]}
+    assert env["RTH_TLS_CERT"] == mounts["tls"] + "/tls.crt" and env["RTH_TLS_KEY"] == mounts["tls"] + "/tls.key"
+    volumes = {v["name"]: v for v in deployment["spec"]["template"]["spec"]["volumes"]}
+    assert volumes["tls"]["secret"]["secretName"] == "rth-tls" and "tokens" in volumes

@@ -23,14 +23,15 @@ def server_binary() -> Path:
 
 
 def write_test_pki(directory: Path) -> Path:
-    """A CA (ca.pem), a server certificate for 127.0.0.1 and localhost (server.pem,
-    server.key) and a client certificate (client.pem, client.key) from `trustme`, as
-    PEM files in `directory`, for TLS tests; returns `directory`."""
+    """A CA (ca.pem), a server certificate for 127.0.0.1, localhost and rth-server
+    (the name deploy/nginx/rth-tls.conf checks replicas against; server.pem,
+    server.key) and a client certificate (client.pem, client.key) from `trustme`,
+    as PEM files in `directory`, for TLS tests; returns `directory`."""
     import trustme
 
     d = Path(directory)
     ca = trustme.CA()
-    server = ca.issue_cert("127.0.0.1", "localhost")
+    server = ca.issue_cert("127.0.0.1", "localhost", "rth-server")
     client = ca.issue_cert("robot-7")
     ca.cert_pem.write_to_path(d / "ca.pem")
     for name, cert in (("server", server), ("client", client)):
