@@ -48,6 +48,7 @@ impl<S, ReqBody, ResBody> tower::Service<Request<ReqBody>> for GrpcErrorMapping<
 where
     S: tower::Service<Request<ReqBody>, Response = Response<ResBody>>,
     S::Future: Send + 'static,
+    ReqBody: http_body::Body + Send + 'static,
     ResBody: Default,
 {
     type Response = Response<RemappedTrailers<ResBody>>;
@@ -62,7 +63,11 @@ where
     fn call(&mut self, request: Request<ReqBody>) -> Self::Future {
         if !is_grpc(request.headers()) {
             metrics::counter!(ERRORS, "code" => "unsupported_media_type").increment(1);
-            return Box::pin(async { Ok(unsupported_media_type()) });
+            let body = request.into_body();
+            return Box::pin(async move {
+                drain(body).await;
+                Ok(unsupported_media_type())
+            });
         }
         let response = self.inner.call(request);
         Box::pin(async move {
@@ -86,6 +91,20 @@ fn is_grpc(headers: &HeaderMap) -> bool {
                 || v.starts_with("application/grpc+")
                 || v.starts_with("application/grpc;")
         })
+}
+
+/// Longest a refused request's body is read before the refusal is sent.
+const DRAIN_LIMIT: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// Reads a refused request's body to its end (or for [`DRAIN_LIMIT`]), so the
+/// refusal is not followed by a stream reset that some clients (curl 7.88)
+/// report instead of the response.
+async fn drain<B: http_body::Body>(body: B) {
+    let mut body = std::pin::pin!(body);
+    let read_all = async {
+        while let Some(Ok(_)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {}
+    };
+    let _ = tokio::time::timeout(DRAIN_LIMIT, read_all).await;
 }
 
 /// HTTP 415, the gRPC protocol's answer to a request that is not gRPC, so an
