@@ -1,6 +1,7 @@
-"""The README's examples, run as written against a server started on 127.0.0.1.
+"""The docs' examples, run as written against a server started on 127.0.0.1.
 
-Every ```sh and ```python block of README.md is preceded by a marker
+Every ```sh and ```python block of README.md and server/README.md is preceded by
+a marker
 
     <!-- doctest: NAME [python=VENV] [until=SECONDS] [skip="why"] -->
 
@@ -34,6 +35,8 @@ from rth_client.testing import free_port, running_server
 
 ROOT = repo_root()
 README = ROOT / "README.md"
+# The documents whose examples run, in this order.
+DOCS = [README, ROOT / "server" / "README.md"]
 MARKER = re.compile(r"<!-- doctest: (?P<name>[\w-]+)(?P<options>.*?) -->\n```(?P<lang>\w+)\n(?P<body>.*?)\n```", re.S)
 FENCE = re.compile(r"^```(sh|python)$", re.M)
 # Commands whose subcommand (the first argument listed under "Commands:" in their
@@ -59,12 +62,16 @@ def blocks(text: str) -> list[Block]:
     return found
 
 
-README_BLOCKS = blocks(README.read_text())
+README_BLOCKS = [b for doc in DOCS for b in blocks(doc.read_text())]
 
 
-def test_every_code_block_is_named():
-    text = README.read_text()
-    assert len(FENCE.findall(text)) == len(README_BLOCKS), "a ```sh or ```python block without a <!-- doctest: NAME --> marker"
+@pytest.mark.parametrize("doc", DOCS, ids=lambda d: str(d.relative_to(ROOT)))
+def test_every_code_block_is_named(doc):
+    text = doc.read_text()
+    assert len(FENCE.findall(text)) == len(blocks(text)), f"{doc}: a ```sh or ```python block without a <!-- doctest: NAME --> marker"
+
+
+def test_block_names_are_unique_and_skips_give_a_reason():
     names = [b.name for b in README_BLOCKS]
     assert len(set(names)) == len(names), f"names repeat: {names}"
     for b in README_BLOCKS:
@@ -132,8 +139,8 @@ def test_the_example_runs_as_written(block, work, server):
         out = run([str(python), "-c", body], work, timeout=300, server=server)
     else:
         out = run(["bash", "-eu", "-c", body], work, timeout=600, server=server)
-    assert out.returncode == 0, f"README block {block.name!r} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
-    assert out.stdout.strip(), f"README block {block.name!r} printed nothing"
+    assert out.returncode == 0, f"doc block {block.name!r} failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    assert out.stdout.strip(), f"doc block {block.name!r} printed nothing"
 
 
 # -- blocks that are not run: their commands must exist and take the flags given ----
