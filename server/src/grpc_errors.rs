@@ -86,10 +86,10 @@ fn is_grpc(headers: &HeaderMap) -> bool {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| {
-            let v = v.to_ascii_lowercase();
-            v == "application/grpc"
-                || v.starts_with("application/grpc+")
-                || v.starts_with("application/grpc;")
+            const GRPC: &str = "application/grpc";
+            v.get(..GRPC.len())
+                .is_some_and(|head| head.eq_ignore_ascii_case(GRPC))
+                && matches!(v.as_bytes().get(GRPC.len()), None | Some(b'+' | b';'))
         })
 }
 
