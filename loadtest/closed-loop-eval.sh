@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
 # Closed-loop evaluation of the shipped checkpoints through the real server, as
-# in loadtest/RESULTS.md: RT-H async, RT-H sync, the flat baseline, and RT-H with
-# the scripted operator's language corrections, on the evaluation seeds.
+# in loadtest/RESULTS.md, on the evaluation seeds: RT-H async, RT-H sync and the
+# flat baseline, each overlapped (the next frame sent while the action executes,
+# as rth-run and a pipelined robot do: the headline figures) and in lockstep,
+# and RT-H with the scripted operator's language corrections (lockstep).
 #
 #   loadtest/closed-loop-eval.sh [EPISODES_PER_TASK] [OUT_DIR]
+#
+# RTH_CHECKPOINT and FLAT_CHECKPOINT pick other checkpoint directories (default:
+# the shipped pair).
 #
 # Needs target/release/rth-server (cargo build --release --workspace --bins) and
 # .venv with client/python installed (./test.sh makes it). Servers listen on
@@ -14,8 +19,8 @@ EPISODES="${1:-50}"
 OUT="${2:-loadtest/out/closed-loop}"
 source loadtest/servers.sh
 
-start rth 50361 8361
-start flat 50362 8362 --checkpoint models/checkpoints/rth-tabletop-flat
+start rth 50361 8361 --checkpoint "${RTH_CHECKPOINT:-models/checkpoints/rth-tabletop}"
+start flat 50362 8362 --checkpoint "${FLAT_CHECKPOINT:-models/checkpoints/rth-tabletop-flat}"
 
 run() { # name server mode [rth-eval flags...]
   local name=$1 server=$2 mode=$3; shift 3
@@ -23,8 +28,11 @@ run() { # name server mode [rth-eval flags...]
   .venv/bin/rth-eval --server "$server" --mode "$mode" --episodes "$EPISODES" --json "$OUT/$name.json.gz" "$@" | tee "$OUT/$name.md"
 }
 
+run rth-async-overlap 127.0.0.1:50361 async --overlap
+run flat-overlap 127.0.0.1:50362 flat --overlap
+run rth-sync-overlap 127.0.0.1:50361 sync --overlap
 run rth-async 127.0.0.1:50361 async
-run rth-sync 127.0.0.1:50361 sync
 run flat 127.0.0.1:50362 flat
+run rth-sync 127.0.0.1:50361 sync
 run rth-async-corrected 127.0.0.1:50361 async --operator scripted
 echo "reports in $OUT"

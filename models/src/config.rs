@@ -226,6 +226,10 @@ pub struct TrainingRun {
     pub train_episodes: usize,
     pub val_episodes: usize,
     pub wall_seconds: f64,
+    /// Each frame learned the action this many steps later (`--action-delay`):
+    /// 1 suits a robot that sends its next frame while the current action executes.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub action_delay: usize,
     /// The trained checkpoint this run started from (`rth-models train --init`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initialized_from: Option<Box<ParentCheckpoint>>,

@@ -128,7 +128,7 @@ mod runs {
     use candle_core::Device;
     use rth_models::nn::max_abs_diff;
     use rth_models::tabletop::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
-    use rth_models::training::examples::Augmentation;
+    use rth_models::training::examples::{Augmentation, Examples};
     use rth_models::training::{
         read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR, LOG_FILE,
     };
@@ -173,6 +173,7 @@ mod runs {
             include_failed: true,
             state: false,
             keypoints: 0,
+            action_delay: 0,
             resume: false,
             init: None,
             corrections: vec![],
@@ -311,7 +312,10 @@ mod runs {
     fn flat_training_has_no_motion_query() {
         let out = tempfile::tempdir().unwrap();
         train(
-            options(out.path(), 4, true),
+            TrainOptions {
+                action_delay: 1,
+                ..options(out.path(), 4, true)
+            },
             &AtomicBool::new(false),
             |_| {},
         )
@@ -319,7 +323,52 @@ mod runs {
         let log = read_log(&out.path().join(LOG_FILE)).unwrap();
         assert!(log.iter().all(|l| l.motion_loss.is_none()));
         let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
-        assert_eq!(policy.config.training_run.unwrap().objective, "flat");
+        let run = policy.config.training_run.unwrap();
+        assert_eq!((run.objective.as_str(), run.action_delay), ("flat", 1));
+    }
+
+    #[test]
+    fn an_action_delay_pairs_each_frame_with_a_later_steps_targets() {
+        let policy = load_policy_dir(
+            Path::new(rth_models::UNTRAINED_CHECKPOINT_DIR),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let load = |delay| Examples::load(&[fixture()], &policy, true, delay, |_| {}).unwrap();
+        let (plain, delayed) = (load(0), load(1));
+        assert_eq!(plain.all.len(), delayed.all.len());
+        for (episode, delayed_episode) in plain.episodes.iter().zip(&delayed.episodes) {
+            let last = episode.steps.len() - 1;
+            let step = |k: usize| &plain.all[episode.steps[k.min(last)]];
+            for k in 0..=last {
+                let (now, next, after) = (step(k), step(k + 1), step(k + 2));
+                let d = &delayed.all[delayed_episode.steps[k]];
+                assert_eq!(
+                    (d.frame_index, &d.pixels, &d.state),
+                    (now.frame_index, &now.pixels, &now.state),
+                    "the frame and state stay"
+                );
+                assert_eq!(
+                    (&d.action, &d.action_tokens, &d.motion, &d.action_prompt),
+                    (
+                        &next.action,
+                        &next.action_tokens,
+                        &next.motion,
+                        &next.action_prompt
+                    ),
+                    "step {k}: the action query learns the next step's action"
+                );
+                assert_eq!(d.next_motion, after.motion, "step {k}: motion query target");
+            }
+        }
+        assert!(
+            plain
+                .all
+                .iter()
+                .zip(&delayed.all)
+                .any(|(a, b)| a.action != b.action),
+            "the fixture's steps have different actions, so the test can fail"
+        );
     }
 
     #[test]

@@ -2,8 +2,11 @@
 paper reports them, through a running rth server.
 
 For each task, `--episodes` seeded episodes (seed, seed + 1, ...) run in the
-MuJoCo tabletop with the server's policy in control, in lockstep (each action
-is computed from the frame it is applied to) and as fast as the server answers.
+MuJoCo tabletop with the server's policy in control, as fast as the server
+answers: in lockstep (each action is computed from the frame it is applied to),
+or with `--overlap` as `rth-run` and a pipelined robot run (the next frame is
+sent while the current action executes, so each action is applied one control
+period after the frame it was computed from).
 The policy ends an episode by emitting terminate (honoured) or runs out of
 `--max-steps`; success is the simulator's check at the end. The report has the
 success rate with a 95 % Wilson interval, mean steps of the successful
@@ -25,6 +28,7 @@ per episode, and each episode's outcome is reported to the server.
 
 from __future__ import annotations
 
+import argparse
 import gzip
 import json
 import math
@@ -143,6 +147,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
     ap.add_argument("--max-steps", type=int, default=80, help="steps at most per episode")
+    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=False, help="send the next frame while the action executes, as rth-run does by default (not with --operator)")
     add_operator_args(ap)
     ap.add_argument("--label", help="name of this run in the table (default: the checkpoint and mode)")
     ap.add_argument("--json", help="write the summary and every episode here (gzip-compressed if it ends in .gz)")
@@ -150,11 +155,13 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.max_steps < 1:
         ap.error("--episodes and --max-steps must be at least 1")
     check_operator_args(ap, args)
+    if args.overlap and args.operator != "none":
+        ap.error("--overlap cannot go with --operator: the operator judges each step on the scene it was answered for, so operated episodes run in lockstep")
 
     client = connect(args)
     info = client.model_info()
     operated = args.operator != "none"
-    label = args.label or f"{info.name} ({args.mode}{f', {args.operator} operator' if operated else ''})"
+    label = args.label or f"{info.name} ({args.mode}{', overlapped' if args.overlap else ''}{f', {args.operator} operator' if operated else ''})"
     if not info.trained:
         print(f"note: checkpoint {info.name} is UNTRAINED; expect every episode to fail", file=sys.stderr)
     env = TabletopEnv(image_size=info.image_size)
@@ -169,7 +176,7 @@ def main(argv=None) -> int:
             try:
                 r = run_episode(
                     client, env, task, args.seed + k, session, f"eval-{TASKS[task]}-{args.seed + k}-{time.time_ns()}",
-                    mode=args.mode, max_steps=args.max_steps, hz=0.0, overlap=False, honor_terminate=True,
+                    mode=args.mode, max_steps=args.max_steps, hz=0.0, overlap=args.overlap, honor_terminate=True,
                     on_step=lambda frame, result, reach=reach: reach(), operator=operator,
                 )
             finally:
@@ -189,7 +196,7 @@ def main(argv=None) -> int:
     print()
     print(markdown(label, rows))
     if args.json:
-        write_report(args.json, {"label": label, "checkpoint": info.name, "trained": info.trained, "mode": args.mode, "seed": args.seed, "summary": rows, "episodes": episodes})
+        write_report(args.json, {"label": label, "checkpoint": info.name, "trained": info.trained, "mode": args.mode, "overlap": args.overlap, "seed": args.seed, "summary": rows, "episodes": episodes})
     return 0
 
 

@@ -10,6 +10,7 @@ import pytest
 from rth_client.evaluate import main, read_report, wilson_interval
 from rth_client.operator import ScriptedOperator
 from rth_client.run import run_episode
+from rth_client.session import StreamingSession
 from rth_client.sim import TabletopEnv
 from rth_client.stubs import load
 
@@ -41,6 +42,39 @@ def test_rth_eval_writes_a_report(server, tmp_path, capsys):
     assert 0 < reaches[0] and reaches[-1] < 60
     assert row["reach_cm_median"] == pytest.approx((reaches[0] + reaches[1]) / 2)
     assert "| pick the red cube |" in capsys.readouterr().out
+
+
+def test_overlap_sends_each_frame_while_the_previous_action_executes(server, tmp_path, capsys, monkeypatch):
+    sent, stepped = [], []
+    submit, step = StreamingSession.submit, TabletopEnv.step
+
+    def recording_submit(self, frame, *args, **kwargs):
+        sent.append(frame.copy())
+        return submit(self, frame, *args, **kwargs)
+
+    def recording_step(self, action):
+        frame = step(self, action)
+        stepped.append(frame.copy())
+        return frame
+
+    monkeypatch.setattr(StreamingSession, "submit", recording_submit)
+    monkeypatch.setattr(TabletopEnv, "step", recording_step)
+    out = tmp_path / "eval.json"
+    assert main(["--server", server.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "4", "--overlap", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["overlap"] is True and "overlapped" in capsys.readouterr().out
+    # The first frame goes twice (for the first action and, while it executes, the
+    # second); then each frame is the one the action before the previous left.
+    assert len(sent) == 4 and len(stepped) == report["episodes"][0]["steps"] == 4
+    assert (sent[0] == sent[1]).all()
+    for k in (2, 3):
+        assert (sent[k] == stepped[k - 2]).all()
+
+
+def test_overlap_and_an_operator_are_refused_together(server):
+    with pytest.raises(SystemExit) as exit:
+        main(["--server", server.target, "--episodes", "1", "--overlap", "--operator", "scripted"])
+    assert exit.value.code == 2
 
 
 def test_a_compressed_report_reads_back_and_compares(server, tmp_path):

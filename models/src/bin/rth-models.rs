@@ -151,6 +151,10 @@ struct EvalArgs {
     /// Also score failed episodes' steps.
     #[arg(long)]
     include_failed: bool,
+    /// Score each frame against the action this many steps later (default:
+    /// the RT-H checkpoint's training `action_delay`, 0 if it has none).
+    #[arg(long)]
+    action_delay: Option<usize>,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
     /// Weight dtype for PaliGemma checkpoints: f32, bf16 or f16.
@@ -218,6 +222,12 @@ struct TrainArgs {
     /// token of where things are); 0 keeps the checkpoint's.
     #[arg(long, default_value_t = 0)]
     keypoints: usize,
+    /// Pair each frame with the action (and motion) this many steps later:
+    /// 1 trains for a robot that sends its next frame while the current
+    /// action executes (`rth-run`'s default), whose answers are applied one
+    /// control period after their frame. Recorded in the checkpoint.
+    #[arg(long, default_value_t = 0)]
+    action_delay: usize,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,

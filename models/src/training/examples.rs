@@ -25,8 +25,9 @@ pub struct Example {
     pub pixels: Vec<u8>,
     /// The robot state the frame was seen in (the dataset's `state_names`).
     pub state: Vec<f32>,
+    /// The action to learn: this step's, or a later step's with an action delay.
     pub action: Vec<f32>,
-    /// The labeled motion of this step's own action (the action query's condition).
+    /// The labeled motion of `action` (the action query's condition).
     pub motion: String,
     /// The labeled motion of the next step (the motion query's target: RT-H's
     /// motion query predicts one step ahead, which asynchronous querying uses).
@@ -63,10 +64,13 @@ impl Examples {
     /// failure) and tokenizes them with `policy`'s tokenizer, prompts and
     /// action tokenizer. Labels come from the datasets (the Rust labeler).
     /// `include_failed` keeps failed episodes too (for tiny test datasets).
+    /// `action_delay` pairs each frame with the targets of the step that many
+    /// steps later (see [`Examples::delay_targets`]).
     pub fn load(
         dirs: &[PathBuf],
         policy: &Policy,
         include_failed: bool,
+        action_delay: usize,
         mut progress: impl FnMut(usize),
     ) -> Result<Self> {
         let size = policy.config.image_size;
@@ -182,14 +186,53 @@ impl Examples {
                 reason: "no steps of successful episodes to train on".into(),
             });
         }
+        for ep in &mut out.episodes {
+            ep.steps.sort_by_key(|&i| out.all[i].frame_index);
+        }
+        out.delay_targets(action_delay);
         out.link_next_motions(policy)?;
         Ok(out)
     }
 
-    fn link_next_motions(&mut self, policy: &Policy) -> Result<()> {
-        for ep in &mut self.episodes {
-            ep.steps.sort_by_key(|&i| self.all[i].frame_index);
+    /// Makes each step's action and motion (the action query's target and
+    /// condition) those of the step `delay` steps later in its episode, the
+    /// last step's where the episode ends sooner; frame and state stay. A
+    /// robot that sends its next frame while the current action executes
+    /// applies each answer one control period after the frame it was computed
+    /// from: trained with delay 1, the policy answers with the action for the
+    /// state the robot will be in. The motion query's target follows (the
+    /// motion one step after the delayed one).
+    fn delay_targets(&mut self, delay: usize) {
+        if delay == 0 {
+            return;
         }
+        for ep in &self.episodes {
+            let Some(last) = ep.steps.len().checked_sub(1) else {
+                continue;
+            };
+            let targets: Vec<_> = (0..ep.steps.len())
+                .map(|k| {
+                    let later = &self.all[ep.steps[(k + delay).min(last)]];
+                    (
+                        later.action.clone(),
+                        later.action_tokens.clone(),
+                        later.motion.clone(),
+                        later.action_prompt.clone(),
+                    )
+                })
+                .collect();
+            for (&i, (action, action_tokens, motion, action_prompt)) in ep.steps.iter().zip(targets)
+            {
+                let ex = &mut self.all[i];
+                ex.action = action;
+                ex.action_tokens = action_tokens;
+                ex.motion = motion;
+                ex.action_prompt = action_prompt;
+            }
+        }
+    }
+
+    fn link_next_motions(&mut self, policy: &Policy) -> Result<()> {
         for ep in &self.episodes {
             for (k, &i) in ep.steps.iter().enumerate() {
                 let next = ep.steps.get(k + 1).copied().unwrap_or(i);

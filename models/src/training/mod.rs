@@ -80,6 +80,9 @@ pub struct TrainOptions {
     pub state: bool,
     /// Spatial-softmax keypoints to add (0: keep the checkpoint's).
     pub keypoints: usize,
+    /// Train each frame on the action this many steps later (a robot that
+    /// overlaps its round trip with the executing action needs 1).
+    pub action_delay: usize,
     pub resume: bool,
     /// Start from this trained checkpoint's weights, mean frame, architecture
     /// and tokenizer (fine-tuning), with a fresh optimizer and schedule.
@@ -441,6 +444,7 @@ impl Trainer {
             train_episodes: split.0,
             val_episodes: split.1,
             wall_seconds: state.elapsed_secs,
+            action_delay: self.opts.action_delay,
             initialized_from: self.parent.clone(),
             corrections: corrections.map(|c| c.used.clone()),
         });
@@ -708,11 +712,17 @@ pub fn train(
         }
     };
 
-    let examples = Examples::load(&opts.datasets, &trainer.policy, opts.include_failed, |n| {
-        if n % 2000 == 0 {
-            progress(Progress::Loading { steps: n })
-        }
-    })?;
+    let examples = Examples::load(
+        &opts.datasets,
+        &trainer.policy,
+        opts.include_failed,
+        opts.action_delay,
+        |n| {
+            if n % 2000 == 0 {
+                progress(Progress::Loading { steps: n })
+            }
+        },
+    )?;
     let (train_idx, val_idx) = examples.split(opts.val_fraction, opts.seed);
     if train_idx.is_empty() || val_idx.is_empty() {
         return Err(ModelError::InvalidConfig(format!(

@@ -71,6 +71,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         include_failed: args.include_failed,
         state: args.state,
         keypoints: args.keypoints,
+        action_delay: args.action_delay,
         resume: args.resume,
         init: args.init.clone(),
         corrections: args.corrections.clone(),
@@ -239,19 +240,26 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         forced_steps,
         json: json_out,
         include_failed,
+        action_delay,
         threads,
         dtype,
     } = args;
     let pool = model_thread_pool(threads)?;
     let rth = load(&checkpoint, &dtype)?;
+    let trained_delay = rth
+        .config
+        .training_run
+        .as_ref()
+        .map_or(0, |r| r.action_delay);
+    let action_delay = action_delay.unwrap_or(trained_delay);
     let flat = flat_checkpoint
         .as_deref()
         .map(|dir| load(dir, &dtype))
         .transpose()?;
-    let examples = Examples::load(&data, &rth, include_failed, |_| {})?;
+    let examples = Examples::load(&data, &rth, include_failed, action_delay, |_| {})?;
     let idx = spread(examples.all.len(), max_steps);
     eprintln!(
-        "scoring {} of {} held-out steps ({} episodes)",
+        "scoring {} of {} held-out steps ({} episodes), action delay {action_delay}",
         idx.len(),
         examples.all.len(),
         examples.episodes.len()
@@ -273,6 +281,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             "checkpoint": rth.config.name,
             "flat_checkpoint": flat.as_ref().map(|f| f.config.name.clone()),
             "data": data,
+            "action_delay": action_delay,
             "offline": report,
             "forced_motions": forced,
             "action_names": rth.actions.space().names(),
