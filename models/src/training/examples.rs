@@ -29,8 +29,9 @@ pub struct Example {
     pub action: Vec<f32>,
     /// The labeled motion of `action` (the action query's condition).
     pub motion: String,
-    /// The labeled motion of the next step (the motion query's target: RT-H's
-    /// motion query predicts one step ahead, which asynchronous querying uses).
+    /// The labeled motion of the step after `motion`'s (the motion query's
+    /// target: RT-H's motion query predicts one step ahead, which asynchronous
+    /// querying uses).
     /// The last step of an episode has no next step and keeps its own motion.
     pub next_motion: String,
     /// Action-bin tokens of `action`, one per dimension.
