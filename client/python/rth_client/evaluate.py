@@ -6,7 +6,9 @@ MuJoCo tabletop with the server's policy in control, as fast as the server
 answers: in lockstep (each action is computed from the frame it is applied to),
 or with `--overlap` as `rth-run` and a pipelined robot run (the next frame is
 sent while the current action executes, so each action is applied one control
-period after the frame it was computed from).
+period after the frame it was computed from). Overlapped, the state sent with a
+frame is the one the executing action commands (`--no-forecast-state`: the
+frame's own), as a robot's controller knows its commanded pose.
 The policy ends an episode by emitting terminate (honoured) or runs out of
 `--max-steps`; success is the simulator's check at the end. The report has the
 success rate with a 95 % Wilson interval, mean steps of the successful
@@ -43,7 +45,7 @@ import numpy as np
 from .cli import add_server_args, connect, friendly_errors, parser
 from .client import MODES
 from .operator import make_operator
-from .run import add_operator_args, check_operator_args, run_episode
+from .run import add_operator_args, add_overlap_args, check_operator_args, run_episode
 from .environments import add_env_args, resolve
 
 
@@ -133,7 +135,7 @@ def read_report(path) -> dict:
 
 
 # What must be equal for two reports to be parts of one evaluation.
-SAME_RUN_KEYS = ("label", "checkpoint", "trained", "environment", "mode", "overlap")
+SAME_RUN_KEYS = ("label", "checkpoint", "trained", "environment", "mode", "overlap", "forecast_state")
 
 
 def merge_reports(reports: list[dict]) -> dict:
@@ -176,7 +178,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
     ap.add_argument("--max-steps", type=int, help="steps at most per episode (default: the environment's limit, tabletop 80, Meta-World 500)")
-    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=False, help="send the next frame while the action executes, as rth-run does by default (not with --operator)")
+    add_overlap_args(ap, default=False)
     add_operator_args(ap)
     ap.add_argument("--label", help="name of this run in the table (default: the checkpoint and mode)")
     ap.add_argument("--json", help="write the summary and every episode here (gzip-compressed if it ends in .gz)")
@@ -192,10 +194,12 @@ def main(argv=None) -> int:
     environment, tasks = resolve([d.name for d in info.action_space], args.env, args.tasks)
     max_steps = args.max_steps or environment.max_steps
     operated = args.operator != "none"
-    label = args.label or f"{info.name} ({args.mode}{', overlapped' if args.overlap else ''}{f', {args.operator} operator' if operated else ''})"
     if not info.trained:
         print(f"note: checkpoint {info.name} is UNTRAINED; expect every episode to fail", file=sys.stderr)
     env = environment.make(info.image_size)
+    forecast = args.overlap and args.forecast_state and env.commands_state
+    overlapped = f", overlapped{', state forecast' if forecast else ''}" if args.overlap else ""
+    label = args.label or f"{info.name} ({args.mode}{overlapped}{f', {args.operator} operator' if operated else ''})"
     rows, episodes = [], []
     started = time.perf_counter()
     for task in tasks:
@@ -207,7 +211,7 @@ def main(argv=None) -> int:
             try:
                 r = run_episode(
                     client, env, task, args.seed + k, session, f"eval-{environment.tasks[task]}-{args.seed + k}-{time.time_ns()}",
-                    mode=args.mode, max_steps=max_steps, hz=0.0, overlap=args.overlap, honor_terminate=True,
+                    mode=args.mode, max_steps=max_steps, hz=0.0, overlap=args.overlap, forecast_state=forecast, honor_terminate=True,
                     on_step=lambda frame, result, reach=reach: reach(), operator=operator,
                 )
             finally:
@@ -227,7 +231,7 @@ def main(argv=None) -> int:
     print()
     print(markdown(label, rows))
     if args.json:
-        write_report(args.json, {"label": label, "checkpoint": info.name, "trained": info.trained, "environment": environment.name, "mode": args.mode, "overlap": args.overlap, "seed": args.seed, "summary": rows, "episodes": episodes})
+        write_report(args.json, {"label": label, "checkpoint": info.name, "trained": info.trained, "environment": environment.name, "mode": args.mode, "overlap": args.overlap, "forecast_state": forecast, "seed": args.seed, "summary": rows, "episodes": episodes})
     return 0
 
 

@@ -101,6 +101,9 @@ class MetaWorldEnv:
     # Meta-World's success is a flag that, once raised, decides the episode:
     # `rth_client.run.run_episode` ends the episode there, as its evaluation does.
     ends_on_success = True
+    # The state is the measured hand, which trails its mocap target: there is
+    # no exact state to forecast an action's end with.
+    commands_state = False
 
     def __init__(self, image_size: int = 96):
         self.image_size = image_size

@@ -4,8 +4,10 @@ Each episode is one streaming session. With `--overlap` (the default) the frame
 seen when an action starts executing is sent at once, so the server computes
 the next action while the robot executes this one: the control loop runs at
 max(latency, 1/hz) per step instead of latency + 1/hz, and each action is
-computed from a frame one control period old. `--no-overlap` waits for each
-action before sending the next frame (lockstep).
+computed from a frame one control period old. The state sent with that frame
+is the one the executing action commands (`--no-forecast-state`: the frame's
+own), so only the picture is old. `--no-overlap` waits for each action before
+sending the next frame (lockstep).
 
 `--operator scripted` adds the scripted operator (`rth_client.operator`): it
 corrects the policy in language when its motion disagrees with the scripted
@@ -83,16 +85,21 @@ def run_episode(
     on_step=None,
     deadline: float | None = None,
     operator=None,
+    forecast_state: bool = True,
 ) -> EpisodeReport:
     """One episode; `hz` > 0 makes each action take 1/hz s of wall clock, as on a robot.
     `on_step(frame, result)` sees each frame with the step whose action is applied to it.
     The episode also ends at `deadline` (a time.perf_counter() value), and on a
     simulator whose `ends_on_success` is set (Meta-World), at its first success.
     `operator` (from `rth_client.operator`) reviews every step; the episode then
-    runs in lockstep and its outcome is reported to the server at the end."""
+    runs in lockstep and its outcome is reported to the server at the end.
+    With `forecast_state`, an overlapped frame goes with the state the executing
+    action commands (`env.proprio_after`) where the simulator knows it
+    (`env.commands_state`): the frame is a period old, the state is not."""
     frame = env.reset(task, seed)
     report = EpisodeReport(task, seed, False, 0, False, 0.0)
     overlap = overlap and operator is None
+    forecast_state = forecast_state and env.commands_state
     steered = 0
     start = time.perf_counter()
     with StreamingSession(client, session_id, task, episode_id=episode_id, mode=mode) as session:
@@ -113,7 +120,8 @@ def run_episode(
                 operator.review(env, result)
             more = report.steps < max_steps
             if overlap and more:
-                pending = session.submit(frame, env.proprio())
+                state = env.proprio_after(action) if forecast_state else env.proprio()
+                pending = session.submit(frame, state)
             executing = time.perf_counter()
             frame = env.step(action)
             if hz > 0:
@@ -219,6 +227,12 @@ def check_operator_args(ap, args):
         ap.error("--operator scripted corrects motions, which a flat policy has none of; use --operator teleop")
 
 
+def add_overlap_args(ap, default: bool) -> None:
+    """--overlap and --forecast-state, as rth-run and rth-eval take them."""
+    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=default, help="send the next frame while the action executes, as a pipelined robot does (not with --operator)")
+    ap.add_argument("--forecast-state", action=argparse.BooleanOptionalAction, default=True, help="with --overlap, send with each frame the state the executing action commands, not the older one the frame shows (tabletop; Meta-World's state is measured, so it sends the frame's)")
+
+
 @friendly_errors
 def main(argv=None) -> int:
     ap = parser("Run simulator episodes against a running rth server.")
@@ -230,7 +244,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
     ap.add_argument("--max-steps", type=int, help="steps at most per episode (default: tabletop 60, Meta-World 500)")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate each action takes in wall clock; 0 = as fast as possible")
-    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes (not with --operator)")
+    add_overlap_args(ap, default=True)
     ap.add_argument("--ignore-terminate", action="store_true", help="run --max-steps steps even when the policy says terminate")
     ap.add_argument("--session-id", default="rth-run", help="the session (robot) id; `rth-console --session` attaches to it")
     ap.add_argument("--gif", help="save a GIF per episode: PATH with {episode} in it, e.g. out/ep{episode}.gif")
@@ -261,7 +275,7 @@ def main(argv=None) -> int:
         try:
             r = run_episode(
                 client, env, task, args.seed + k, args.session_id, f"{args.session_id}-{environment.tasks[task]}-{args.seed + k}-{time.time_ns()}",
-                mode=args.mode, max_steps=max_steps, hz=args.hz, overlap=args.overlap,
+                mode=args.mode, max_steps=max_steps, hz=args.hz, overlap=args.overlap, forecast_state=args.forecast_state,
                 honor_terminate=not args.ignore_terminate, on_step=gif, operator=operator,
             )
         finally:

@@ -124,6 +124,8 @@ class TabletopEnv:
     # Success is judged on the final scene (a cube can be lifted and dropped), so
     # an episode runs until the policy says terminate or the steps run out.
     ends_on_success = False
+    # The state is the commanded pose, so `proprio_after` knows it exactly.
+    commands_state = True
 
     def __init__(self, image_size: int = 96):
         self.image_size = image_size
@@ -149,6 +151,21 @@ class TabletopEnv:
 
     def proprio(self) -> np.ndarray:
         return np.concatenate([self.hand_pos, [self.hand_yaw, self.grip]])
+
+    def proprio_after(self, action) -> np.ndarray:
+        """The state `proprio()` will give once `action` has executed: the pose
+        it commands, which a pipelined controller knows while the action runs."""
+        target, target_yaw, grip = self._commanded_after(action)
+        return np.concatenate([target, [target_yaw, grip]])
+
+    def _commanded_after(self, action) -> tuple[np.ndarray, float, float]:
+        """Hand position, yaw and grip that `action` commands from here."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (8,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 8 finite values {ACTION_NAMES}, got {action!r}")
+        a = np.clip(a, ACTION_LOW, ACTION_HIGH)
+        target = np.clip(self.hand_pos + a[1:4], WORKSPACE_LOW, WORKSPACE_HIGH)
+        return target, self.hand_yaw + a[6], float(np.clip(self.grip + GRIP_RATE * a[7], -1, 1))
 
     def reach_distance(self) -> float:
         """Fingertips to the task's object (the cube to pick, push or carry, the
@@ -204,14 +221,8 @@ class TabletopEnv:
 
     def step(self, action) -> np.ndarray:
         """Applies one action (see module doc) and returns the next frame."""
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (8,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be 8 finite values {ACTION_NAMES}, got {action!r}")
-        a = np.clip(a, ACTION_LOW, ACTION_HIGH)
-        start = self.hand_pos.copy()
-        target = np.clip(start + a[1:4], WORKSPACE_LOW, WORKSPACE_HIGH)
-        start_yaw, target_yaw = self.hand_yaw, self.hand_yaw + a[6]
-        self.grip = float(np.clip(self.grip + GRIP_RATE * a[7], -1, 1))
+        start, start_yaw = self.hand_pos.copy(), self.hand_yaw
+        target, target_yaw, self.grip = self._commanded_after(action)
         self._apply_grip()
         for i in range(1, SUBSTEPS + 1):
             f = i / SUBSTEPS

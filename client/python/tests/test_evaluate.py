@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from rth_client.evaluate import main, merge_reports, read_report, wilson_interval
@@ -72,31 +73,39 @@ def test_rth_eval_writes_a_report(server, tmp_path, capsys):
     assert "| pick the red cube |" in capsys.readouterr().out
 
 
-def test_overlap_sends_each_frame_while_the_previous_action_executes(server, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("forecast", [True, False])
+def test_overlap_sends_each_frame_while_the_previous_action_executes(server, tmp_path, capsys, monkeypatch, forecast):
     sent, stepped = [], []
     submit, step = StreamingSession.submit, TabletopEnv.step
 
-    def recording_submit(self, frame, *args, **kwargs):
-        sent.append(frame.copy())
-        return submit(self, frame, *args, **kwargs)
+    def recording_submit(self, frame, state, *args, **kwargs):
+        sent.append((frame.copy(), np.array(state)))
+        return submit(self, frame, state, *args, **kwargs)
 
     def recording_step(self, action):
         frame = step(self, action)
-        stepped.append(frame.copy())
+        stepped.append((frame.copy(), self.proprio()))
         return frame
 
     monkeypatch.setattr(StreamingSession, "submit", recording_submit)
     monkeypatch.setattr(TabletopEnv, "step", recording_step)
     out = tmp_path / "eval.json"
-    assert main(["--server", server.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "4", "--overlap", "--json", str(out)]) == 0
+    flags = [] if forecast else ["--no-forecast-state"]
+    assert main(["--server", server.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "4", "--overlap", *flags, "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["overlap"] is True and "overlapped" in capsys.readouterr().out
+    assert report["overlap"] is True and report["forecast_state"] is forecast
+    assert ("overlapped, state forecast" in capsys.readouterr().out) is forecast
     # The first frame goes twice (for the first action and, while it executes, the
     # second); then each frame is the one the action before the previous left.
     assert len(sent) == 4 and len(stepped) == report["episodes"][0]["steps"] == 4
-    assert (sent[0] == sent[1]).all()
+    assert (sent[0][0] == sent[1][0]).all()
     for k in (2, 3):
-        assert (sent[k] == stepped[k - 2]).all()
+        assert (sent[k][0] == stepped[k - 2][0]).all()
+    # The state goes with its frame, or (forecast) is the one the executing action commands.
+    for k in (1, 2, 3):
+        state = stepped[k - 1][1] if forecast else (stepped[k - 2][1] if k >= 2 else sent[0][1])
+        assert np.array_equal(sent[k][1], state)
+    assert not np.array_equal(stepped[0][1], sent[0][1]), "the first action moved nothing, so the states cannot tell forecast from not"
 
 
 def test_overlap_and_an_operator_are_refused_together(server):

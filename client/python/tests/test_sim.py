@@ -67,6 +67,17 @@ def test_bad_actions_and_tasks_are_rejected(env):
         env.reset("dance", seed=0)
 
 
+def test_the_state_an_action_commands_is_known_before_it_executes(env):
+    env.reset("pick the red cube", seed=0)
+    # A small move, one past the speed limit (clipped), and the gripper saturating.
+    for action in (act(x=0.02, y=-0.03, z=0.01, yaw=0.1, gripper=1), act(x=5.0, gripper=1), act(z=-0.05, gripper=-1)):
+        forecast = env.proprio_after(action)
+        env.step(action)
+        assert np.array_equal(forecast, env.proprio())
+    with pytest.raises(ValueError, match="8 finite"):
+        env.proprio_after([0.0] * 7)
+
+
 def test_resets_are_reproducible_from_the_seed(env):
     env.reset("pick the red cube", seed=5)
     a = env.object_pos("green_cube")
