@@ -39,7 +39,9 @@ class Environment:
     def make(self, image_size: int = 96):
         """A simulator of this environment with `image_size` square frames: it
         has reset(task, seed), step(action), proprio(), success(),
-        reach_distance(), expert_action(), render() and close()."""
+        reach_distance(), expert_action(), render() and close(); where its
+        `commands_state` is set, proprio() is the commanded pose and
+        proprio_after(action) the one an action commands."""
         return self._make(image_size)
 
     def check_task(self, task: str, field: str = "task") -> None:
