@@ -10,7 +10,8 @@
 #
 # ENV=metaworld collects on Meta-World MT10 with the rth-metaworld-mt10 pair in
 # .venv-metaworld (default ENV=tabletop); RTH_CHECKPOINT and FLAT_CHECKPOINT pick
-# other checkpoint directories.
+# other checkpoint directories, and RTH_MODELS_BIN the rth-models that summarizes
+# the recordings (default target/release/rth-models).
 # Then: rth-models corrections OUT/rth.rthc, and rth-models train --corrections
 # (README, "Learning from corrections"). Servers listen on 127.0.0.1 only.
 set -euo pipefail
@@ -45,5 +46,5 @@ wait "$language"
 cat "$OUT/rth.out" "$OUT/flat.out"
 for name in rth flat; do
   echo "== $OUT/$name.rthc"
-  target/release/rth-models corrections "$OUT/$name.rthc"
+  "${RTH_MODELS_BIN:-target/release/rth-models}" corrections "$OUT/$name.rthc"
 done
