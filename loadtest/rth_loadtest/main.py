@@ -206,6 +206,7 @@ def parse_robots(text: str) -> list[int]:
 def main(argv=None) -> int:
     from rth_client.client import MODES
     from rth_client.environments import add_env_args, resolve
+    from rth_client.run import add_overlap_args
 
     ap = parser(__doc__.split("\n\n")[0].replace("\n", " "))
     add_server_args(ap)  # --server (loopback only here), --token and the TLS files
@@ -215,7 +216,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=40, help="steps per episode")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate; each action takes 1/hz s (0 = as fast as possible)")
     ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
-    ap.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True, help="send the next frame while the action executes")
+    add_overlap_args(ap, default=True)
     ap.add_argument("--honor-terminate", action="store_true", help="end episodes when the policy says terminate (off: a load test measures serving, and an untrained checkpoint says it at once)")
     add_env_args(ap, "a task to cycle through (repeatable; default: all the environment's)")
     ap.add_argument("--seed", type=int, default=0, help="episode seeds start here")
@@ -237,7 +238,7 @@ def main(argv=None) -> int:
     base = RobotConfig(
         index=0, server=args.server, tasks=tasks, duration_s=args.duration,
         max_episodes=args.episodes_per_robot, max_steps=args.max_steps, hz=args.hz, mode=args.mode,
-        overlap=args.overlap, honor_terminate=args.honor_terminate, seed=args.seed, timeout_s=args.step_timeout,
+        overlap=args.overlap, forecast_state=args.forecast_state, honor_terminate=args.honor_terminate, seed=args.seed, timeout_s=args.step_timeout,
         token=args.token, tls=client.tls, env=environment.name,
     )
     # The report never holds the token; TLS shows as on or off.
@@ -252,9 +253,10 @@ def main(argv=None) -> int:
         print(f"K={k}: {summaries[-1]['steps']} steps, {rate_cell(summaries[-1])} steps/s", file=sys.stderr, flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
+    overlap = ("on, state forecast" if args.forecast_state else "on") if args.overlap else "off"
     title = (
         f"rth-loadtest vs {args.server}: checkpoint {info.name} ({trained}), mode {args.mode}, "
-        f"{args.hz:g} Hz, overlap {'on' if args.overlap else 'off'}; {machine()}"
+        f"{args.hz:g} Hz, overlap {overlap}; {machine()}"
     )
     report = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -25,6 +25,7 @@ class RobotConfig:
     token: str | None = None
     tls: object = None  # rth_client.client.TlsFiles, for a server started with --tls-cert
     env: str = "tabletop"  # a name of rth_client.environments.ENVIRONMENTS
+    forecast_state: bool = True  # with overlap, the state the executing action commands (run_episode)
 
 
 def run_robot(cfg: RobotConfig, ready, start, results) -> None:
@@ -59,7 +60,7 @@ def run_robot(cfg: RobotConfig, ready, start, results) -> None:
             rep = run_episode(
                 client, env, task, seed, f"load-{cfg.index}", f"load-{cfg.index}-{k}-{t0:.0f}",
                 mode=cfg.mode, max_steps=cfg.max_steps, hz=cfg.hz, overlap=cfg.overlap,
-                honor_terminate=cfg.honor_terminate, on_step=record, deadline=deadline,
+                forecast_state=cfg.forecast_state, honor_terminate=cfg.honor_terminate, on_step=record, deadline=deadline,
             )
             episodes.append({"task": task, "seed": seed, "success": rep.success, "steps": rep.steps})
         except Exception as e:  # grpc.RpcError carries a status code; anything else counts by type

@@ -15,6 +15,7 @@ def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
     assert code == 0
     report = json.loads((out / "report.json").read_text())
     assert report["checkpoint"] == {"name": "rth-tabletop", "trained": True}
+    assert report["config"]["overlap"] is True and report["config"]["forecast_state"] is True
     by_k = {r["robots"]: r for r in report["results"]}
     assert set(by_k) == {1, 2}
     for k, r in by_k.items():
@@ -25,7 +26,7 @@ def test_a_tiny_run_writes_its_report(server, tmp_path, capsys):
         assert sum(r["batch_size"]["histogram"].values()) == r["steps"]
         assert len(report["steps"][str(k)]["rows"]) == r["steps"]
     assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "| 2 |" in (out / "report.md").read_text()
+    assert "| 2 |" in (out / "report.md").read_text() and "overlap on, state forecast" in (out / "report.md").read_text()
     assert "UNTRAINED" not in capsys.readouterr().out
 
 
@@ -45,9 +46,10 @@ def test_robots_reach_a_tls_server_with_a_token(tmp_path, capsys):
     with running_server(tmp_path, args, tls=TlsFiles(pki / "ca.pem"), token="fleet-secret") as server:
         out = tmp_path / "report"
         flags = ["--server", server.target, "--tls-ca", str(pki / "ca.pem"), "--token", "fleet-secret"]
-        code = main([*flags, "--robots", "2", "--duration", "2", "--max-steps", "3", "--hz", "20", "--out", str(out)])
+        code = main([*flags, "--robots", "2", "--duration", "2", "--max-steps", "3", "--hz", "20", "--no-forecast-state", "--out", str(out)])
         assert code == 0
         report = json.loads((out / "report.json").read_text())
+        assert report["config"]["forecast_state"] is False and "state forecast" not in (out / "report.md").read_text()
         assert report["results"][0]["steps"] > 0 and report["results"][0]["errors"] == {}
         assert report["config"]["tls"] is True and "fleet-secret" not in (out / "report.json").read_text()
 
