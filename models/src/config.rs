@@ -45,6 +45,39 @@ fn is_zero(n: &usize) -> bool {
     *n == 0
 }
 
+fn is_zero_f64(x: &f64) -> bool {
+    *x == 0.0
+}
+
+/// Which step's labeled motion the motion query learns for a frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionTarget {
+    /// The next step's (the paper's asynchronous querying: the answer is
+    /// applied one step after its frame).
+    #[default]
+    Next,
+    /// The frame's own step's (synchronous querying: the answer conditions
+    /// the action query on the same frame).
+    Current,
+}
+
+impl MotionTarget {
+    pub fn parse(text: &str) -> Result<Self> {
+        match text {
+            "next" => Ok(Self::Next),
+            "current" => Ok(Self::Current),
+            other => Err(ModelError::InvalidConfig(format!(
+                "--motion-target {other:?}: use next or current"
+            ))),
+        }
+    }
+
+    fn is_next(&self) -> bool {
+        *self == Self::Next
+    }
+}
+
 impl ArchConfig {
     /// The committed default: 96 px frames in 64 patches, width 128.
     pub fn tiny(vocab_size: usize) -> Self {
@@ -230,6 +263,13 @@ pub struct TrainingRun {
     /// 1 suits a robot that sends its next frame while the current action executes.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub action_delay: usize,
+    /// Which step's motion the motion query learned (`--motion-target`).
+    #[serde(default, skip_serializing_if = "MotionTarget::is_next")]
+    pub motion_target: MotionTarget,
+    /// Share of action-query examples conditioned on the previous step's
+    /// labeled motion (`--motion-jitter`), the answer of a lagging query.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub motion_jitter: f64,
     /// The trained checkpoint this run started from (`rth-models train --init`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initialized_from: Option<Box<ParentCheckpoint>>,

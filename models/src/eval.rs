@@ -13,6 +13,7 @@ use rand::{rngs::StdRng, SeedableRng};
 use serde::Serialize;
 
 use crate::backend::ImageState;
+use crate::config::MotionTarget;
 use crate::decoding::QueryKind;
 use crate::error::Result;
 use crate::motion::{LanguageMotion, MotionComponent};
@@ -170,6 +171,15 @@ fn same_dominant(policy: &Policy, a: &str, b: &str) -> bool {
     }
 }
 
+/// The motion target `policy` was trained with (`next` for one without a record).
+pub fn trained_motion_target(policy: &Policy) -> MotionTarget {
+    policy
+        .config
+        .training_run
+        .as_ref()
+        .map_or(MotionTarget::Next, |r| r.motion_target)
+}
+
 /// One row of the offline table.
 #[derive(Debug, Clone, Serialize)]
 pub struct MseRow {
@@ -180,15 +190,25 @@ pub struct MseRow {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct MotionAccuracy {
-    /// Frame t's motion query against the labeled motion of step t + 1 (what it was trained for).
+    /// Which step's motion the query was trained for (and is scored against).
+    pub target: MotionTarget,
+    /// Frame t's motion query against the labeled motion it was trained for
+    /// (step t + 1's, or step t's for a `current` target).
     pub exact: f64,
     /// The same, comparing only the leading dimension and its sign.
     pub dominant: f64,
     /// How often the predicted motion differs between frame t − 1 and frame t:
     /// a query that ignores the image never changes its answer within a task.
     pub changes_between_frames: f64,
-    /// How often the labels do (motion of step t against that of step t + 1).
+    /// How often the labels do (the target against the labeled motion one step before it).
     pub label_changes_between_frames: f64,
+    /// `exact` on the steps where the labels change (a transition).
+    pub exact_at_transitions: f64,
+    /// `exact` on the steps where they do not.
+    pub exact_within_motions: f64,
+    /// Share of wrong answers that name the labeled motion one step before
+    /// the target's: the query lags, continuing a motion the labels have left.
+    pub wrong_answers_that_lag: f64,
 }
 
 /// The motion query on the episodes' first frames. The arm starts at home in
@@ -225,7 +245,10 @@ fn first_frames(policy: &Policy, examples: &Examples) -> Result<FirstFrames> {
     let mut labeled_by_task = std::collections::BTreeMap::<&str, BTreeSet<_>>::new();
     for (&i, p) in firsts.iter().zip(&predicted) {
         let ex = &examples.all[i];
-        let (got, want) = (directions(policy, p), directions(policy, &ex.next_motion));
+        let (got, want) = (
+            directions(policy, p),
+            directions(policy, &ex.motion_query_target),
+        );
         same += usize::from(got.is_some() && got == want);
         predicted_by_task.entry(&ex.task).or_default().insert(got);
         labeled_by_task.entry(&ex.task).or_default().insert(want);
@@ -281,13 +304,26 @@ pub fn offline_report(
     let prev: Vec<usize> = idx.iter().map(|&i| previous_step(examples, i)).collect();
     let predicted_before = predict_motions(rth, examples, &prev)?;
     let (mut exact, mut dom, mut changes, mut label_changes) = (0usize, 0usize, 0usize, 0usize);
+    let (mut exact_at_transitions, mut wrong, mut lagging) = (0usize, 0usize, 0usize);
+    let motion_target = trained_motion_target(rth);
     for ((p, before), &i) in predicted.iter().zip(&predicted_before).zip(idx) {
-        let want = &examples.all[i].next_motion;
+        let ex = &examples.all[i];
+        let want = &ex.motion_query_target;
+        // The labeled motion one step before the target's.
+        let earlier = match motion_target {
+            MotionTarget::Next => &ex.motion,
+            MotionTarget::Current => &examples.all[previous_step(examples, i)].motion,
+        };
+        let transition = earlier != want;
         exact += (p == want) as usize;
+        exact_at_transitions += (transition && p == want) as usize;
+        wrong += (p != want) as usize;
+        lagging += (p != want && p == earlier) as usize;
         dom += same_dominant(rth, p, want) as usize;
         changes += (p != before) as usize;
-        label_changes += (examples.all[i].motion != *want) as usize;
+        label_changes += transition as usize;
     }
+    let share = |part: usize, whole: usize| part as f64 / whole.max(1) as f64;
     let n = idx.len().max(1) as f64;
     let first_frames = first_frames(rth, examples)?;
     let episodes: std::collections::BTreeSet<usize> =
@@ -297,10 +333,14 @@ pub fn offline_report(
         episodes: episodes.len(),
         rows,
         motion_accuracy: MotionAccuracy {
+            target: motion_target,
             exact: exact as f64 / n,
             dominant: dom as f64 / n,
             changes_between_frames: changes as f64 / n,
             label_changes_between_frames: label_changes as f64 / n,
+            exact_at_transitions: share(exact_at_transitions, label_changes),
+            exact_within_motions: share(exact - exact_at_transitions, idx.len() - label_changes),
+            wrong_answers_that_lag: share(lagging, wrong),
         },
         first_frames,
     })

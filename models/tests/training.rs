@@ -126,6 +126,7 @@ mod runs {
     use std::sync::atomic::{AtomicBool, Ordering};
 
     use candle_core::Device;
+    use rth_models::config::MotionTarget;
     use rth_models::nn::max_abs_diff;
     use rth_models::tabletop::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
     use rth_models::training::examples::{Augmentation, Examples};
@@ -174,6 +175,8 @@ mod runs {
             state: false,
             keypoints: 0,
             action_delay: 0,
+            motion_target: MotionTarget::Next,
+            motion_jitter: 0.0,
             resume: false,
             init: None,
             corrections: vec![],
@@ -364,7 +367,17 @@ mod runs {
             &Device::Cpu,
         )
         .unwrap();
-        let load = |delay| Examples::load(&[fixture()], &policy, true, delay, |_| {}).unwrap();
+        let load = |delay| {
+            Examples::load(
+                &[fixture()],
+                &policy,
+                true,
+                delay,
+                MotionTarget::Next,
+                |_| {},
+            )
+            .unwrap()
+        };
         let (plain, delayed) = (load(0), load(1));
         assert_eq!(plain.all.len(), delayed.all.len());
         for (episode, delayed_episode) in plain.episodes.iter().zip(&delayed.episodes) {
@@ -388,7 +401,10 @@ mod runs {
                     ),
                     "step {k}: the action query learns the next step's action"
                 );
-                assert_eq!(d.next_motion, after.motion, "step {k}: motion query target");
+                assert_eq!(
+                    d.motion_query_target, after.motion,
+                    "step {k}: motion query target"
+                );
             }
         }
         assert!(
@@ -399,6 +415,73 @@ mod runs {
                 .any(|(a, b)| a.action != b.action),
             "the fixture's steps have different actions, so the test can fail"
         );
+    }
+
+    #[test]
+    fn the_motion_target_and_the_lagged_prompt_follow_the_episode() {
+        let policy = load_policy_dir(
+            Path::new(rth_models::UNTRAINED_CHECKPOINT_DIR),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let load = |target| Examples::load(&[fixture()], &policy, true, 0, target, |_| {}).unwrap();
+        let (next, current) = (load(MotionTarget::Next), load(MotionTarget::Current));
+        let mut transitions = 0;
+        for episode in &next.episodes {
+            let last = episode.steps.len() - 1;
+            for k in 0..=last {
+                let i = episode.steps[k];
+                let later = &next.all[episode.steps[(k + 1).min(last)]];
+                let earlier = &next.all[episode.steps[k.saturating_sub(1)]];
+                assert_eq!(next.all[i].motion_query_target, later.motion, "step {k}");
+                assert_eq!(current.all[i].motion_query_target, current.all[i].motion);
+                assert_eq!(next.all[i].lagged_action_prompt, earlier.action_prompt);
+                transitions += usize::from(later.motion != next.all[i].motion);
+            }
+        }
+        assert!(
+            transitions > 0,
+            "the fixture's motions change, so the test can fail"
+        );
+    }
+
+    #[test]
+    fn motion_target_and_jitter_are_recorded_and_need_the_motion_query() {
+        let out = tempfile::tempdir().unwrap();
+        train(
+            TrainOptions {
+                motion_target: MotionTarget::Current,
+                motion_jitter: 0.5,
+                ..options(out.path(), 4, false)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        let run = policy.config.training_run.unwrap();
+        assert_eq!(
+            (run.motion_target, run.motion_jitter),
+            (MotionTarget::Current, 0.5)
+        );
+        for (flat, jitter, target) in [
+            (true, 0.0, MotionTarget::Current),
+            (true, 0.2, MotionTarget::Next),
+            (false, 1.5, MotionTarget::Next),
+        ] {
+            let out = tempfile::tempdir().unwrap();
+            let err = train(
+                TrainOptions {
+                    motion_target: target,
+                    motion_jitter: jitter,
+                    ..options(out.path(), 4, flat)
+                },
+                &AtomicBool::new(false),
+                |_| {},
+            )
+            .unwrap_err();
+            assert!(err.to_string().contains("motion_"), "{err}");
+        }
     }
 
     #[test]
@@ -559,6 +642,8 @@ mod runs {
 
     #[test]
     fn eval_prints_the_offline_and_forced_motion_tables() {
+        let dir = tempfile::tempdir().unwrap();
+        let json = dir.path().join("offline.json");
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_rth-models"))
             .args([
                 "eval",
@@ -568,6 +653,8 @@ mod runs {
                 "--threads",
                 "1",
             ])
+            .arg("--json")
+            .arg(&json)
             .arg("--data")
             .arg(fixture())
             .arg("--checkpoint")
@@ -593,9 +680,21 @@ mod runs {
             "labeled (ground truth)",
             "| move arm forward |",
             "| close gripper |",
+            "(frame t → motion of step t+1)",
+            "Exact where the labels change",
         ] {
             assert!(stdout.contains(row), "{row:?} missing from\n{stdout}");
         }
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        let acc = &report["offline"]["motion_accuracy"];
+        let share = |key: &str| acc[key].as_f64().unwrap();
+        let changes = share("label_changes_between_frames");
+        assert!(changes > 0.0, "{acc}");
+        let mixed = changes * share("exact_at_transitions")
+            + (1.0 - changes) * share("exact_within_motions");
+        assert!((mixed - share("exact")).abs() < 1e-9, "{acc}");
+        assert_eq!(acc["target"], "next");
     }
 
     mod corrections {

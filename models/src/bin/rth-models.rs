@@ -230,6 +230,17 @@ struct TrainArgs {
     /// control period after their frame. Recorded in the checkpoint.
     #[arg(long, default_value_t = 0)]
     action_delay: usize,
+    /// The motion query's target for a frame: next (the next step's motion,
+    /// for asynchronous querying) or current (the frame's own step's, for
+    /// synchronous querying: serve with mode sync). Recorded in the checkpoint.
+    #[arg(long, default_value = "next")]
+    motion_target: String,
+    /// Share of demonstration steps whose action query is conditioned on the
+    /// previous step's labeled motion (what a lagging motion query gives), so
+    /// it learns to act on the frame when the motion is stale. Recorded in
+    /// the checkpoint.
+    #[arg(long, default_value_t = 0.0)]
+    motion_jitter: f64,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,

@@ -224,9 +224,10 @@ fn example(
             .map_err(|e| at(format!("correction {text:?}: {e}")))
     };
     let motion = parse(&m.correction)?;
-    let next_motion = parse(label)?;
-    let mut next_motion_tokens = policy.tokenizer.encode(&next_motion)?;
-    next_motion_tokens.push(policy.tokenizer.eos);
+    let action_prompt = policy.action_prompt(&m.task, &motion)?;
+    let motion_query_target = parse(label)?;
+    let mut motion_query_tokens = policy.tokenizer.encode(&motion_query_target)?;
+    motion_query_tokens.push(policy.tokenizer.eos);
     Ok(Example {
         episode,
         frame_index: m.step_index as usize,
@@ -235,10 +236,11 @@ fn example(
         action: m.action.clone(),
         action_tokens,
         motion_prompt: policy.motion_prompt(&m.task)?,
-        action_prompt: policy.action_prompt(&m.task, &motion)?,
+        lagged_action_prompt: action_prompt.clone(),
+        action_prompt,
         flat_prompt: policy.flat_prompt(&m.task)?,
-        next_motion_tokens,
-        next_motion,
+        motion_query_tokens,
+        motion_query_target,
         motion,
         task: m.task.clone(),
     })

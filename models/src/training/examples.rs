@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
 use rand::{rngs::StdRng, seq::SliceRandom, Rng, SeedableRng};
 
-use crate::config::{ImageNormalization, TrainingData};
+use crate::config::{ImageNormalization, MotionTarget, TrainingData};
 use crate::dataset::Dataset;
 use crate::error::{ModelError, Result};
 use crate::policy::Policy;
@@ -29,15 +29,18 @@ pub struct Example {
     pub action: Vec<f32>,
     /// The labeled motion of `action` (the action query's condition).
     pub motion: String,
-    /// The labeled motion of the step after `motion`'s (the motion query's
-    /// target: RT-H's motion query predicts one step ahead, which asynchronous
-    /// querying uses).
-    /// The last step of an episode has no next step and keeps its own motion.
-    pub next_motion: String,
+    /// The motion query's target. By default the labeled motion of the step
+    /// after `motion`'s (RT-H's motion query predicts one step ahead, which
+    /// asynchronous querying uses; the last step of an episode keeps its
+    /// own); `motion` itself with [`MotionTarget::Current`].
+    pub motion_query_target: String,
     /// Action-bin tokens of `action`, one per dimension.
     pub action_tokens: Vec<u32>,
-    /// Word tokens of `next_motion`, then `<eos>`.
-    pub next_motion_tokens: Vec<u32>,
+    /// Word tokens of `motion_query_target`, then `<eos>`.
+    pub motion_query_tokens: Vec<u32>,
+    /// The action prompt with the previous step's labeled motion (the first
+    /// step's own): what a motion query that lags one step would give.
+    pub lagged_action_prompt: Vec<u32>,
     pub motion_prompt: Vec<u32>,
     pub action_prompt: Vec<u32>,
     pub flat_prompt: Vec<u32>,
@@ -66,12 +69,14 @@ impl Examples {
     /// action tokenizer. Labels come from the datasets (the Rust labeler).
     /// `include_failed` keeps failed episodes too (for tiny test datasets).
     /// `action_delay` pairs each frame with the targets of the step that many
-    /// steps later (see [`Examples::delay_targets`]).
+    /// steps later (see [`Examples::delay_targets`]); `motion_target` picks
+    /// the motion query's target (see [`MotionTarget`]).
     pub fn load(
         dirs: &[PathBuf],
         policy: &Policy,
         include_failed: bool,
         action_delay: usize,
+        motion_target: MotionTarget,
         mut progress: impl FnMut(usize),
     ) -> Result<Self> {
         let size = policy.config.image_size;
@@ -154,6 +159,7 @@ impl Examples {
                         frame_index: step.frame_index as usize,
                         motion_prompt: policy.motion_prompt(&step.task)?,
                         flat_prompt: policy.flat_prompt(&step.task)?,
+                        lagged_action_prompt: action_prompt.clone(),
                         action_prompt,
                         task: step.task,
                         pixels: img.into_raw(),
@@ -164,8 +170,8 @@ impl Examples {
                             .collect(),
                         action: step.action,
                         motion: step.motion.clone(),
-                        next_motion: step.motion,
-                        next_motion_tokens: vec![],
+                        motion_query_target: step.motion,
+                        motion_query_tokens: vec![],
                     });
                     progress(out.all.len());
                 }
@@ -191,7 +197,8 @@ impl Examples {
             ep.steps.sort_by_key(|&i| out.all[i].frame_index);
         }
         out.delay_targets(action_delay);
-        out.link_next_motions(policy)?;
+        out.link_lagged_prompts();
+        out.link_motion_targets(policy, motion_target)?;
         Ok(out)
     }
 
@@ -233,25 +240,37 @@ impl Examples {
         }
     }
 
-    fn link_next_motions(&mut self, policy: &Policy) -> Result<()> {
+    fn link_lagged_prompts(&mut self) {
+        for ep in &self.episodes {
+            for (k, &i) in ep.steps.iter().enumerate().skip(1) {
+                self.all[i].lagged_action_prompt = self.all[ep.steps[k - 1]].action_prompt.clone();
+            }
+        }
+    }
+
+    fn link_motion_targets(&mut self, policy: &Policy, target: MotionTarget) -> Result<()> {
+        let ahead = match target {
+            MotionTarget::Next => 1,
+            MotionTarget::Current => 0,
+        };
         for ep in &self.episodes {
             for (k, &i) in ep.steps.iter().enumerate() {
-                let next = ep.steps.get(k + 1).copied().unwrap_or(i);
-                self.all[i].next_motion = self.all[next].motion.clone();
+                let next = ep.steps.get(k + ahead).copied().unwrap_or(i);
+                self.all[i].motion_query_target = self.all[next].motion.clone();
             }
         }
         for ex in &mut self.all {
-            let mut tokens = policy.tokenizer.encode(&ex.next_motion)?;
+            let mut tokens = policy.tokenizer.encode(&ex.motion_query_target)?;
             if tokens.len() > policy.config.max_motion_tokens {
                 return Err(ModelError::InvalidPrompt(format!(
                     "motion {:?} has {} tokens, the checkpoint allows {}",
-                    ex.next_motion,
+                    ex.motion_query_target,
                     tokens.len(),
                     policy.config.max_motion_tokens
                 )));
             }
             tokens.push(policy.tokenizer.eos);
-            ex.next_motion_tokens = tokens;
+            ex.motion_query_tokens = tokens;
         }
         Ok(())
     }

@@ -31,7 +31,9 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{
     fresh_config, load_with_kernels, seeded_weights, write_checkpoint, CheckpointFiles, InitOptions,
 };
-use crate::config::{CheckpointConfig, CorrectionsUsed, ParentCheckpoint, TrainingRun};
+use crate::config::{
+    CheckpointConfig, CorrectionsUsed, MotionTarget, ParentCheckpoint, TrainingRun,
+};
 use crate::error::{ModelError, Result};
 use crate::eval::{answer, normalized_mse, MotionSource};
 use crate::nn::Kernels;
@@ -83,6 +85,12 @@ pub struct TrainOptions {
     /// Train each frame on the action this many steps later (a robot that
     /// overlaps its round trip with the executing action needs 1).
     pub action_delay: usize,
+    /// Which step's motion the motion query learns for a frame.
+    pub motion_target: MotionTarget,
+    /// Share of demonstration steps whose action query is conditioned on the
+    /// previous step's labeled motion, so it learns to act on the frame when
+    /// an asynchronous motion query lags.
+    pub motion_jitter: f64,
     pub resume: bool,
     /// Start from this trained checkpoint's weights, mean frame, architecture
     /// and tokenizer (fine-tuning), with a fresh optimizer and schedule.
@@ -316,6 +324,8 @@ impl Trainer {
         for &(k, ex, _) in steps.iter().filter(|(_, _, p)| p.action) {
             let prompt = if self.opts.flat {
                 &ex.flat_prompt
+            } else if self.opts.motion_jitter > 0.0 && rng.random_bool(self.opts.motion_jitter) {
+                &ex.lagged_action_prompt
             } else {
                 &ex.action_prompt
             };
@@ -331,7 +341,7 @@ impl Trainer {
                 image: &images[k],
                 prompt: &ex.motion_prompt,
             });
-            motion_targets.push(&ex.next_motion_tokens);
+            motion_targets.push(&ex.motion_query_tokens);
         }
         let prefilled: Vec<_> = model.prefill(&items)?.into_iter().map(Arc::new).collect();
         let (action_queries, motion_queries) = prefilled.split_at(action_targets.len());
@@ -383,13 +393,14 @@ impl Trainer {
         Ok(((picked * mask)?.sum_all()? / (-(count as f64)))?)
     }
 
-    /// Normalized action MSE of the served query on validation steps: async
-    /// (motion from the previous frame) for RT-H, the flat query for flat.
+    /// Normalized action MSE of the served query on validation steps: the
+    /// flat query for flat; for RT-H the mode its motion target serves,
+    /// async (motion from the previous frame) or sync (from the same frame).
     fn validate(&self, examples: &Examples, val: &[usize]) -> Result<f64> {
-        let source = if self.opts.flat {
-            MotionSource::Flat
-        } else {
-            MotionSource::PreviousFrame
+        let source = match (self.opts.flat, self.opts.motion_target) {
+            (true, _) => MotionSource::Flat,
+            (false, MotionTarget::Next) => MotionSource::PreviousFrame,
+            (false, MotionTarget::Current) => MotionSource::SameFrame,
         };
         let answers = answer(&self.policy, examples, val, &source)?;
         let truth: Vec<&[f32]> = val
@@ -450,6 +461,8 @@ impl Trainer {
             val_episodes: split.1,
             wall_seconds: state.elapsed_secs,
             action_delay: self.opts.action_delay,
+            motion_target: self.opts.motion_target,
+            motion_jitter: self.opts.motion_jitter,
             initialized_from: self.parent.clone(),
             corrections: corrections.map(|c| c.used.clone()),
         });
@@ -648,6 +661,18 @@ pub fn train(
     if opts.datasets.is_empty() {
         return Err(ModelError::InvalidConfig("no dataset given".into()));
     }
+    if !(0.0..=1.0).contains(&opts.motion_jitter) {
+        return Err(ModelError::InvalidConfig(format!(
+            "motion_jitter is {}, must be a share between 0 and 1",
+            opts.motion_jitter
+        )));
+    }
+    if opts.flat && (opts.motion_jitter > 0.0 || opts.motion_target != MotionTarget::Next) {
+        return Err(ModelError::InvalidConfig(
+            "motion_jitter and motion_target need RT-H's motion query; the flat baseline has none"
+                .into(),
+        ));
+    }
     std::fs::create_dir_all(&opts.out).map_err(io_err(&opts.out))?;
     let resume_from = if opts.resume {
         Some(resumable_dir(&opts.out).ok_or_else(|| {
@@ -736,6 +761,7 @@ pub fn train(
         &trainer.policy,
         opts.include_failed,
         opts.action_delay,
+        opts.motion_target,
         |n| {
             if n % 2000 == 0 {
                 progress(Progress::Loading { steps: n })

@@ -10,7 +10,10 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow, OfflineReport};
+use rth_models::config::MotionTarget;
+use rth_models::eval::{
+    basic_motions, forced_motions, offline_report, trained_motion_target, ForcedRow, OfflineReport,
+};
 use rth_models::threads::model_thread_pool;
 use rth_models::training::corrections::{CorrectionQueries, MotionLabels};
 use rth_models::training::examples::{Augmentation, Examples};
@@ -69,6 +72,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
         state: args.state,
         keypoints: args.keypoints,
         action_delay: args.action_delay,
+        motion_target: MotionTarget::parse(&args.motion_target)?,
+        motion_jitter: args.motion_jitter,
         resume: args.resume,
         init: args.init.clone(),
         corrections: args.corrections.clone(),
@@ -253,7 +258,14 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         .as_deref()
         .map(|dir| load(dir, &dtype))
         .transpose()?;
-    let examples = Examples::load(&data, &rth, include_failed, action_delay, |_| {})?;
+    let examples = Examples::load(
+        &data,
+        &rth,
+        include_failed,
+        action_delay,
+        trained_motion_target(&rth),
+        |_| {},
+    )?;
     let idx = spread(examples.all.len(), max_steps);
     eprintln!(
         "scoring {} of {} held-out steps ({} episodes), action delay {action_delay}",
@@ -316,7 +328,11 @@ fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
     }
     let acc = &report.motion_accuracy;
     println!(
-        "\nMotion query (frame t → motion of step t+1): exact phrase {:.1} %, leading dimension and sign {:.1} %",
+        "\nMotion query (frame t → motion of step {}): exact phrase {:.1} %, leading dimension and sign {:.1} %",
+        match acc.target {
+            MotionTarget::Next => "t+1",
+            MotionTarget::Current => "t",
+        },
         100.0 * acc.exact,
         100.0 * acc.dominant
     );
@@ -324,6 +340,12 @@ fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
         "Its answer changes between consecutive frames on {:.1} % of steps (the labels change on {:.1} %; a query blind to the image never changes)",
         100.0 * acc.changes_between_frames,
         100.0 * acc.label_changes_between_frames
+    );
+    println!(
+        "Exact where the labels change {:.1} %, elsewhere {:.1} %; {:.1} % of wrong answers name the motion one step before the target's (the query lags)",
+        100.0 * acc.exact_at_transitions,
+        100.0 * acc.exact_within_motions,
+        100.0 * acc.wrong_answers_that_lag
     );
     let first = &report.first_frames;
     println!(
