@@ -36,7 +36,7 @@ from rth_client.testing import free_port, running_server
 ROOT = repo_root()
 README = ROOT / "README.md"
 # The documents whose examples run, in this order.
-DOCS = [README, ROOT / "server" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop-delay1" / "README.md", ROOT / "models" / "checkpoints" / "rth-metaworld-mt10" / "README.md", ROOT / "models" / "checkpoints" / "rth-metaworld-mt10-intervene30" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop-16k" / "README.md"]
+DOCS = [README, ROOT / "server" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop-delay1" / "README.md", ROOT / "models" / "checkpoints" / "rth-metaworld-mt10" / "README.md", ROOT / "models" / "checkpoints" / "rth-metaworld-mt10-intervene30" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop-16k" / "README.md", ROOT / "models" / "checkpoints" / "rth-tabletop-motion-current" / "README.md"]
 MARKER = re.compile(r"<!-- doctest: (?P<name>[\w-]+)(?P<options>.*?) -->\n```(?P<lang>\w+)\n(?P<body>.*?)\n```", re.S)
 FENCE = re.compile(r"^```(sh|python)$", re.M)
 # Commands whose subcommand (the first argument listed under "Commands:" in their
