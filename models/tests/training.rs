@@ -360,13 +360,17 @@ mod runs {
         assert_eq!((run.objective.as_str(), run.action_delay), ("flat", 1));
     }
 
-    #[test]
-    fn an_action_delay_pairs_each_frame_with_a_later_steps_targets() {
-        let policy = load_policy_dir(
+    fn untrained_policy() -> rth_models::Policy {
+        load_policy_dir(
             Path::new(rth_models::UNTRAINED_CHECKPOINT_DIR),
             &Device::Cpu,
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn an_action_delay_pairs_each_frame_with_a_later_steps_targets() {
+        let policy = untrained_policy();
         let load = |delay| {
             Examples::load(
                 &[fixture()],
@@ -419,11 +423,7 @@ mod runs {
 
     #[test]
     fn the_motion_target_and_the_lagged_prompt_follow_the_episode() {
-        let policy = load_policy_dir(
-            Path::new(rth_models::UNTRAINED_CHECKPOINT_DIR),
-            &Device::Cpu,
-        )
-        .unwrap();
+        let policy = untrained_policy();
         let load = |target| Examples::load(&[fixture()], &policy, true, 0, target, |_| {}).unwrap();
         let (next, current) = (load(MotionTarget::Next), load(MotionTarget::Current));
         let mut transitions = 0;
