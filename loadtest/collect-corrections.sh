@@ -10,8 +10,11 @@
 #
 # ENV=metaworld collects on Meta-World MT10 with the rth-metaworld-mt10 pair in
 # .venv-metaworld (default ENV=tabletop); RTH_CHECKPOINT and FLAT_CHECKPOINT pick
-# other checkpoint directories, and RTH_MODELS_BIN the rth-models that summarizes
-# the recordings (default target/release/rth-models).
+# other checkpoint directories, RTH_MODE the querying mode the language
+# corrections are collected in (default async; sync for a checkpoint trained with
+# --motion-target current), COLLECT which of the two to collect (default
+# "rth flat"), and RTH_MODELS_BIN the rth-models that summarizes the recordings
+# (default target/release/rth-models).
 # Then: rth-models corrections OUT/rth.rthc, and rth-models train --corrections
 # (README, "Learning from corrections"). Servers listen on 127.0.0.1 only.
 set -euo pipefail
@@ -20,6 +23,12 @@ EPISODES="${1:-30}"
 SEED="${2:-1000}"
 OUT="${3:-loadtest/out/corrections}"
 ENV="${ENV:-tabletop}"
+RTH_MODE="${RTH_MODE:-async}"
+COLLECT="${COLLECT:-rth flat}"
+case "$RTH_MODE" in async | sync) ;; *) echo "RTH_MODE is async or sync, not $RTH_MODE" >&2; exit 2 ;; esac
+for name in $COLLECT; do
+  case "$name" in rth | flat) ;; *) echo "COLLECT names rth and/or flat, not $name" >&2; exit 2 ;; esac
+done
 case "$ENV" in
   tabletop) VENV=.venv; MAX_STEPS=80; CHECKPOINT=models/checkpoints/rth-tabletop ;;
   metaworld) VENV=.venv-metaworld; MAX_STEPS=500; CHECKPOINT=models/checkpoints/rth-metaworld-mt10 ;;
@@ -28,8 +37,9 @@ esac
 source loadtest/servers.sh
 mapfile -t TASKS < <("$VENV/bin/python" -c "from rth_client.environments import ENVIRONMENTS; print('\n'.join(ENVIRONMENTS['$ENV'].tasks))")
 
-start rth 50371 8371 --checkpoint "${RTH_CHECKPOINT:-$CHECKPOINT}"
-start flat 50372 8372 --checkpoint "${FLAT_CHECKPOINT:-$CHECKPOINT-flat}"
+collecting() { [[ " $COLLECT " == *" $1 "* ]]; }
+collecting rth && start rth 50371 8371 --checkpoint "${RTH_CHECKPOINT:-$CHECKPOINT}"
+collecting flat && start flat 50372 8372 --checkpoint "${FLAT_CHECKPOINT:-$CHECKPOINT-flat}"
 
 collect() { # name server mode operator
   local name=$1 server=$2 mode=$3 operator=$4
@@ -39,12 +49,14 @@ collect() { # name server mode operator
       --json "$OUT/$name-${task// /_}.json" | tail -n 1
   done
 }
-collect rth 127.0.0.1:50371 async scripted > "$OUT/rth.out" &
-language=$!
-collect flat 127.0.0.1:50372 flat teleop > "$OUT/flat.out"
-wait "$language"
-cat "$OUT/rth.out" "$OUT/flat.out"
-for name in rth flat; do
+collectors=()
+collecting rth && { collect rth 127.0.0.1:50371 "$RTH_MODE" scripted > "$OUT/rth.out" & collectors+=($!); }
+collecting flat && { collect flat 127.0.0.1:50372 flat teleop > "$OUT/flat.out" & collectors+=($!); }
+wait "${collectors[@]}"
+for name in $COLLECT; do
+  cat "$OUT/$name.out"
+done
+for name in $COLLECT; do
   echo "== $OUT/$name.rthc"
   "${RTH_MODELS_BIN:-target/release/rth-models}" corrections "$OUT/$name.rthc"
 done

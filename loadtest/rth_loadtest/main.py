@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rth_client.cli import add_server_args, connect, friendly_errors, parser
+from rth_client.cli import add_mode_arg, add_server_args, connect, friendly_errors, parser, resolve_mode
 from .robot import RobotConfig, run_robot
 
 STEP_FIELDS = ["t_s", "client_ms", "queue_wait_ms", "model_ms", "batch_size"]
@@ -204,7 +204,6 @@ def parse_robots(text: str) -> list[int]:
 
 @friendly_errors
 def main(argv=None) -> int:
-    from rth_client.client import MODES
     from rth_client.environments import add_env_args, resolve
     from rth_client.run import add_overlap_args
 
@@ -215,7 +214,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes-per-robot", type=int, default=0, help="stop a robot after this many episodes (0 = run for --duration)")
     ap.add_argument("--max-steps", type=int, default=40, help="steps per episode")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate; each action takes 1/hz s (0 = as fast as possible)")
-    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
+    add_mode_arg(ap)
     add_overlap_args(ap, default=True)
     ap.add_argument("--honor-terminate", action="store_true", help="end episodes when the policy says terminate (off: a load test measures serving, and an untrained checkpoint says it at once)")
     add_env_args(ap, "a task to cycle through (repeatable; default: all the environment's)")
@@ -233,6 +232,7 @@ def main(argv=None) -> int:
     client = connect(args, timeout=args.step_timeout)
     info = client.model_info()
     client.close()
+    resolve_mode(args, info)
     environment, tasks = resolve([d.name for d in info.action_space], args.env, args.tasks)
     trained = "trained" if info.trained else "UNTRAINED"
     base = RobotConfig(

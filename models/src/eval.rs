@@ -171,15 +171,6 @@ fn same_dominant(policy: &Policy, a: &str, b: &str) -> bool {
     }
 }
 
-/// The motion target `policy` was trained with (`next` for one without a record).
-pub fn trained_motion_target(policy: &Policy) -> MotionTarget {
-    policy
-        .config
-        .training_run
-        .as_ref()
-        .map_or(MotionTarget::Next, |r| r.motion_target)
-}
-
 /// One row of the offline table.
 #[derive(Debug, Clone, Serialize)]
 pub struct MseRow {
@@ -305,7 +296,7 @@ pub fn offline_report(
     let predicted_before = predict_motions(rth, examples, &prev)?;
     let (mut exact, mut dom, mut changes, mut label_changes) = (0usize, 0usize, 0usize, 0usize);
     let (mut exact_at_transitions, mut wrong, mut lagging) = (0usize, 0usize, 0usize);
-    let motion_target = trained_motion_target(rth);
+    let motion_target = rth.motion_target();
     for ((p, before), &i) in predicted.iter().zip(&predicted_before).zip(idx) {
         let ex = &examples.all[i];
         let want = &ex.motion_query_target;

@@ -7,7 +7,7 @@ use candle_core::Tensor;
 
 use crate::action::ActionTokenizer;
 use crate::backend::{Backend, BackendInfo, ImageState, PrefillItem, PrefilledQuery};
-use crate::config::{CheckpointConfig, PolicyConfig};
+use crate::config::{CheckpointConfig, MotionTarget, PolicyConfig};
 use crate::decoding::{beam_search_motions, decode_greedy, Constraints, Finished, QueryKind};
 use crate::error::{ModelError, Result};
 use crate::image_input::{frame_to_tensor_resampled, Frame};
@@ -122,6 +122,15 @@ impl Policy {
     /// The backend's family, size and dtype.
     pub fn backend_info(&self) -> BackendInfo {
         self.model.info(self.parameters)
+    }
+
+    /// The motion target the checkpoint was trained with (`next` for one
+    /// without a training record).
+    pub fn motion_target(&self) -> MotionTarget {
+        self.config
+            .training_run
+            .as_ref()
+            .map_or(MotionTarget::Next, |r| r.motion_target)
     }
 
     /// Whether the model reads a robot state beside each frame.

@@ -129,9 +129,11 @@ mod runs {
     use rth_models::config::MotionTarget;
     use rth_models::nn::max_abs_diff;
     use rth_models::tabletop::model::{PIXEL_MEAN, STATE_MEAN, STATE_STD};
+    use rth_models::training::corrections::MotionLabels;
     use rth_models::training::examples::{Augmentation, Examples};
     use rth_models::training::{
-        read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR, LOG_FILE,
+        inherited_motion_target, read_log, train, Progress, TrainOptions, BEST_DIR, LAST_DIR,
+        LOG_FILE,
     };
     use rth_models::{load_policy_dir, Frame, StepInput, StepMode};
 
@@ -182,7 +184,7 @@ mod runs {
             corrections: vec![],
             correction_queries: None,
             correction_weight: rth_models::training::DEFAULT_CORRECTION_WEIGHT,
-            correction_labels: rth_models::training::corrections::MotionLabels::NextStep,
+            correction_labels: MotionLabels::NextStep,
             command: "test".into(),
         }
     }
@@ -459,10 +461,34 @@ mod runs {
         )
         .unwrap();
         let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        assert_eq!(policy.motion_target(), MotionTarget::Current);
         let run = policy.config.training_run.unwrap();
         assert_eq!(
             (run.motion_target, run.motion_jitter),
             (MotionTarget::Current, 0.5)
+        );
+        // A fine-tune from it, or its resumption, keeps the target unless told otherwise.
+        let best = out.path().join(BEST_DIR);
+        let elsewhere = tempfile::tempdir().unwrap();
+        assert_eq!(
+            inherited_motion_target(elsewhere.path(), false, Some(&best)).unwrap(),
+            MotionTarget::Current
+        );
+        assert_eq!(
+            inherited_motion_target(out.path(), true, None).unwrap(),
+            MotionTarget::Current
+        );
+        assert_eq!(
+            inherited_motion_target(elsewhere.path(), false, None).unwrap(),
+            MotionTarget::Next
+        );
+        assert_eq!(
+            MotionLabels::for_target(MotionTarget::Current),
+            MotionLabels::Steered
+        );
+        assert_eq!(
+            MotionLabels::for_target(MotionTarget::Next),
+            MotionLabels::NextStep
         );
         for (flat, jitter, target) in [
             (true, 0.0, MotionTarget::Current),

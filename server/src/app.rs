@@ -14,7 +14,7 @@ use crate::error::ServeError;
 use crate::recorder::CorrectionRecorder;
 use crate::sessions::{correction_view, Correction, CorrectionView, Session, SessionStore};
 use crate::validation::{
-    check_id, check_state, check_task, frame_pixels, FrameInput, ResumeCorrection,
+    check_id, check_state, check_task, frame_pixels, FrameInput, Mode, ResumeCorrection,
 };
 
 pub struct AppState {
@@ -71,6 +71,8 @@ pub struct ModelView {
     pub image_size: usize,
     pub prompts: rth_models::prompts::PromptTemplates,
     pub modes: Vec<&'static str>,
+    /// The mode a step that names none runs in.
+    pub default_mode: &'static str,
     /// The robot state values each step must send, in order (empty: none).
     pub state_names: Vec<String>,
     /// `tabletop` or `paligemma`.
@@ -331,6 +333,7 @@ impl AppState {
             image_size: cfg.image_size,
             prompts: cfg.prompts.clone(),
             modes: MODES.to_vec(),
+            default_mode: Mode::default_for(&self.policy).name(),
             state_names: cfg.state_names.clone(),
             backend: backend.family,
             parameters: backend.parameters,

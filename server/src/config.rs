@@ -163,8 +163,9 @@ pub struct ServerConfig {
     )]
     pub openpi_state_key: Vec<String>,
     /// Querying mode of openpi steps whose observation names no `mode`
-    /// (async, sync or flat).
-    #[arg(long, env = "RTH_OPENPI_MODE", default_value = "async")]
+    /// (async, sync or flat); empty: the checkpoint's default (sync for one
+    /// trained with `--motion-target current`, else async).
+    #[arg(long, env = "RTH_OPENPI_MODE", default_value = "")]
     pub openpi_mode: String,
 }
 
@@ -245,7 +246,7 @@ impl ServerConfig {
         anyhow::ensure!(!prompt.is_empty(), "--openpi-prompt-key: must not be empty");
         // No period flag: fixed_frequency is refused here, and an observation
         // can still ask for it with its own mode and period.
-        let mode = crate::validation::Mode::parse(&self.openpi_mode, 0).map_err(|e| {
+        let mode = crate::validation::Mode::parse_requested(&self.openpi_mode, 0).map_err(|e| {
             anyhow::anyhow!(
                 "--openpi-mode: {e} (use async, sync or flat; an observation may send \
                      mode fixed_frequency with its period)"

@@ -52,13 +52,15 @@ fn frame_input(frame: Option<pb::Frame>) -> Result<Option<FrameInput>, ServeErro
     }
 }
 
-fn mode_of(mode: i32, period: u64) -> Result<Mode, ServeError> {
+/// A request's mode; `None` for `QUERYING_MODE_UNSPECIFIED` (the checkpoint's default).
+fn mode_of(mode: i32, period: u64) -> Result<Option<Mode>, ServeError> {
     use pb::QueryingMode as Q;
     match Q::try_from(mode) {
-        Ok(Q::Unspecified | Q::Async) => Ok(Mode::Async),
-        Ok(Q::Sync) => Ok(Mode::Sync),
-        Ok(Q::FixedFrequency) => Mode::parse("fixed_frequency", period),
-        Ok(Q::Flat) => Ok(Mode::Flat),
+        Ok(Q::Unspecified) => Ok(None),
+        Ok(Q::Async) => Ok(Some(Mode::Async)),
+        Ok(Q::Sync) => Ok(Some(Mode::Sync)),
+        Ok(Q::FixedFrequency) => Mode::parse("fixed_frequency", period).map(Some),
+        Ok(Q::Flat) => Ok(Some(Mode::Flat)),
         Err(_) => Err(ServeError::invalid(
             "mode",
             format!("unknown querying mode {mode}"),
@@ -203,6 +205,7 @@ fn model_info(v: ModelView) -> pb::ModelInfo {
             flat: v.prompts.flat,
         }),
         modes: v.modes.iter().map(|m| mode_to_pb(m) as i32).collect(),
+        default_mode: mode_to_pb(v.default_mode) as i32,
         backend: v.backend.to_string(),
         parameters: v.parameters as u64,
         dtype: v.dtype.to_string(),

@@ -311,7 +311,7 @@ impl StepJson {
         Ok(RawStep {
             session_id,
             frame: json_frame(self.image_base64, self.raw)?,
-            mode: Mode::parse(&self.mode, self.period)?,
+            mode: Mode::parse_requested(&self.mode, self.period)?,
             episode_id: self.episode_id,
             task: self.task,
             client_time_unix_us: self.client_time_unix_us,
@@ -402,7 +402,7 @@ async fn step_from_request(session_id: String, request: Request) -> Result<RawSt
         session_id,
         task: text("task")?,
         episode_id: text("episode_id")?,
-        mode: Mode::parse(&text("mode")?, period)?,
+        mode: Mode::parse_requested(&text("mode")?, period)?,
         client_time_unix_us: number("client_time_unix_us")?,
         state: number_list("state", &text("state")?)?,
         operator_action: number_list("operator_action", &text("operator_action")?)?,

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use candle_core::Tensor;
+use rth_models::config::MotionTarget;
 use rth_models::{Frame, Policy};
 
 use crate::error::ServeError;
@@ -73,10 +74,19 @@ pub enum Mode {
 }
 
 impl Mode {
+    /// A request's mode: `None` when it names none (the empty name), which
+    /// [`check_fields`] resolves to the checkpoint's [`Mode::default_for`].
+    pub fn parse_requested(name: &str, period: u64) -> Result<Option<Self>, ServeError> {
+        if name.is_empty() {
+            return Ok(None);
+        }
+        Self::parse(name, period).map(Some)
+    }
+
     /// From a mode name and a period (for fixed frequency).
     pub fn parse(name: &str, period: u64) -> Result<Self, ServeError> {
         let mode = match name {
-            "" | "async" => Mode::Async,
+            "async" => Mode::Async,
             "sync" => Mode::Sync,
             "flat" => Mode::Flat,
             "fixed_frequency" => Mode::FixedFrequency(u32::try_from(period).unwrap_or(u32::MAX)),
@@ -88,6 +98,16 @@ impl Mode {
             }
         };
         mode.check_period()
+    }
+
+    /// The mode a step that names none runs in: sync for a checkpoint whose
+    /// motion query was trained on the frame's own step (`--motion-target
+    /// current`: its answer is stale one step later), async otherwise.
+    pub fn default_for(policy: &Policy) -> Self {
+        match policy.motion_target() {
+            MotionTarget::Current => Mode::Sync,
+            MotionTarget::Next => Mode::Async,
+        }
     }
 
     fn check_period(self) -> Result<Self, ServeError> {
@@ -138,7 +158,8 @@ pub struct RawStep {
     pub episode_id: String,
     pub task: String,
     pub frame: Option<FrameInput>,
-    pub mode: Mode,
+    /// `None`: the request named no mode.
+    pub mode: Option<Mode>,
     pub client_time_unix_us: u64,
     pub resume: Option<ResumeState>,
     pub state: Vec<f32>,
@@ -328,12 +349,16 @@ pub async fn frame_pixels(
     })
 }
 
-/// Checks every field of a step but the frame; returns the checked mode.
+/// Checks every field of a step but the frame; returns the checked mode (the
+/// checkpoint's default when the step names none).
 pub fn check_fields(policy: &Policy, raw: &RawStep) -> Result<Mode, ServeError> {
     check_id("session_id", &raw.session_id, true)?;
     check_id("episode_id", &raw.episode_id, false)?;
     check_task(&raw.task)?;
-    let mode = raw.mode.check_period()?;
+    let mode = raw
+        .mode
+        .unwrap_or_else(|| Mode::default_for(policy))
+        .check_period()?;
     if let Some(r) = &raw.resume {
         check_id("resume.episode_id", &r.episode_id, false)?;
         check_step_index(r.step_index)?;
@@ -484,8 +509,43 @@ mod tests {
     }
 
     #[test]
+    fn a_step_naming_no_mode_runs_in_the_checkpoints_default() {
+        let next_target = policy(rth_models::UNTRAINED_CHECKPOINT_DIR);
+        assert_eq!(Mode::default_for(&next_target), Mode::Async);
+        let current_target = policy(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../models/checkpoints/rth-tabletop-motion-current"
+        ));
+        assert_eq!(Mode::default_for(&current_target), Mode::Sync);
+
+        let raw = |mode| RawStep {
+            session_id: "robot-1".into(),
+            episode_id: String::new(),
+            task: "pick the red cube".into(),
+            frame: None,
+            mode,
+            client_time_unix_us: 0,
+            resume: None,
+            state: vec![0.0, 0.0, 0.25, 0.0, -1.0],
+            operator_action: vec![],
+        };
+        assert_eq!(
+            check_fields(&current_target, &raw(None)).unwrap(),
+            Mode::Sync
+        );
+        assert_eq!(
+            check_fields(&current_target, &raw(Some(Mode::Async))).unwrap(),
+            Mode::Async,
+            "a named mode is kept"
+        );
+        assert_eq!(check_fields(&next_target, &raw(None)).unwrap(), Mode::Async);
+    }
+
+    #[test]
     fn modes_parse_and_check_their_period() {
-        assert_eq!(Mode::parse("", 0).unwrap(), Mode::Async);
+        assert_eq!(Mode::parse_requested("", 0).unwrap(), None);
+        assert_eq!(Mode::parse_requested("sync", 0).unwrap(), Some(Mode::Sync));
+        assert!(Mode::parse("", 0).unwrap_err().to_string().contains("mode"));
         assert_eq!(
             Mode::parse("fixed_frequency", 4).unwrap(),
             Mode::FixedFrequency(4)

@@ -218,6 +218,69 @@ async fn async_uses_the_previous_prediction_in_one_round_and_sync_takes_two() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_step_naming_no_mode_runs_in_the_checkpoints_default_mode() {
+    // Trained with --motion-target current: its motion is for the frame's own step.
+    let current = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../models/checkpoints/rth-tabletop-motion-current"
+    );
+    let t = TestServer::start(|cfg| cfg.checkpoint = Some(current.into())).await;
+    let mut c = t.grpc().await;
+    let info = c
+        .get_model(pb::GetModelRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.default_mode, pb::QueryingMode::Sync as i32);
+    for _ in 0..2 {
+        let r = c
+            .step(step_req("unset", pb::QueryingMode::Unspecified))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.mode, pb::QueryingMode::Sync as i32);
+        assert_eq!(r.timings.as_ref().unwrap().model_rounds, 2);
+        assert_eq!(r.motion_used, r.predicted_motion, "the frame's own motion");
+    }
+    let named = c
+        .step(step_req("named", pb::QueryingMode::Async))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        named.mode,
+        pb::QueryingMode::Async as i32,
+        "a named mode is kept"
+    );
+
+    let http = reqwest::Client::new();
+    let model: serde_json::Value = http
+        .get(t.url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(model["default_mode"], "sync");
+    let body: serde_json::Value = http
+        .post(t.url("/v1/sessions/h-unset/step"))
+        .json(&serde_json::json!({
+            "task": "pick the red cube",
+            "state": HOME_STATE,
+            "image_base64": base64::engine::general_purpose::STANDARD.encode(png(40, 40, 2)),
+        }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(body["mode"], "sync", "{body}");
+    t.server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn corrections_steer_expire_and_are_recorded_with_their_frames() {
     let t = TestServer::start(|_| {}).await;
     let mut c = t.grpc().await;
@@ -522,6 +585,7 @@ async fn http_steps_corrections_and_info() {
         .await
         .unwrap();
     assert_eq!(model["trained"], true);
+    assert_eq!(model["default_mode"], "async", "the shipped checkpoint's");
 
     let form = reqwest::multipart::Form::new()
         .part(

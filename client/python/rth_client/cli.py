@@ -42,6 +42,21 @@ def add_server_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--tls-key", help="the private key of --tls-cert (PEM)")
 
 
+def add_mode_arg(ap: argparse.ArgumentParser) -> None:
+    """--mode, as the tools that run steps take it; `resolve_mode` fills in the default."""
+    from .client import MODES
+
+    ap.add_argument("--mode", choices=sorted(MODES), help="querying mode (default: the checkpoint's, GetModel's default_mode: async, or sync for one trained with --motion-target current)")
+
+
+def resolve_mode(args: argparse.Namespace, info) -> str:
+    """`args.mode`, or the checkpoint's default mode when none was given (stored back in args)."""
+    from .client import default_mode
+
+    args.mode = args.mode or default_mode(info)
+    return args.mode
+
+
 def connect(args: argparse.Namespace, **kwargs):
     """The RthClient that `add_server_args`' flags describe."""
     from .client import RthClient, TlsFiles

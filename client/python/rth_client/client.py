@@ -21,6 +21,14 @@ MODES = {
 }
 
 
+def default_mode(info) -> str:
+    """The mode a step that names none runs in, from `model_info()`: sync for a
+    checkpoint trained with `--motion-target current`, else async (also from a
+    server too old to say)."""
+    names = {number: name for name, number in MODES.items()}
+    return names.get(info.default_mode, "async")
+
+
 @dataclass
 class StepResult:
     """One step's answer: the action as a float vector in the action space's order."""

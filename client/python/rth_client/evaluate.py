@@ -42,8 +42,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .cli import add_server_args, connect, friendly_errors, parser
-from .client import MODES
+from .cli import add_mode_arg, add_server_args, connect, friendly_errors, parser, resolve_mode
 from .operator import make_operator
 from .run import add_operator_args, add_overlap_args, check_operator_args, run_episode
 from .environments import add_env_args, resolve
@@ -173,7 +172,7 @@ def merge_reports(reports: list[dict]) -> dict:
 def main(argv=None) -> int:
     ap = parser("Closed-loop success rates of the served policy on the simulator's tasks.")
     add_server_args(ap)
-    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
+    add_mode_arg(ap)
     add_env_args(ap, "a task (repeatable); default: all the environment's")
     ap.add_argument("--episodes", type=int, default=50, help="episodes per task")
     ap.add_argument("--seed", type=int, default=0, help="episode k of each task uses seed + k (training data uses seeds from 10000)")
@@ -191,6 +190,7 @@ def main(argv=None) -> int:
 
     client = connect(args)
     info = client.model_info()
+    resolve_mode(args, info)
     environment, tasks = resolve([d.name for d in info.action_space], args.env, args.tasks)
     max_steps = args.max_steps or environment.max_steps
     operated = args.operator != "none"

@@ -30,8 +30,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .cli import add_server_args, connect, friendly_errors, parser
-from .client import MODES, RthClient
+from .cli import add_mode_arg, add_server_args, connect, friendly_errors, parser, resolve_mode
+from .client import RthClient
 from .operator import OPERATORS, make_operator
 from .session import StreamingSession
 from .environments import ENVIRONMENTS, resolve
@@ -241,7 +241,7 @@ def main(argv=None) -> int:
     ap.add_argument("--task", help="the task to run (default: tabletop 'pick the red cube', Meta-World 'reach the goal')")
     ap.add_argument("--episodes", type=int, default=3, help="episodes to run")
     ap.add_argument("--seed", type=int, default=0, help="episode k uses seed + k")
-    ap.add_argument("--mode", default="async", choices=sorted(MODES), help="querying mode")
+    add_mode_arg(ap)
     ap.add_argument("--max-steps", type=int, help="steps at most per episode (default: tabletop 60, Meta-World 500)")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate each action takes in wall clock; 0 = as fast as possible")
     add_overlap_args(ap, default=True)
@@ -262,6 +262,7 @@ def main(argv=None) -> int:
 
     client = connect(args)
     info = client.model_info()
+    resolve_mode(args, info)
     if not info.trained:
         print(f"note: checkpoint {info.name} is UNTRAINED; its actions are meaningless and episodes will fail", file=sys.stderr)
     environment, tasks = resolve([d.name for d in info.action_space], args.env, [args.task] if args.task else None)

@@ -3,17 +3,20 @@
 import json
 import subprocess
 import sys
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from rth_client.binaries import repo_root
 from rth_client.evaluate import main, merge_reports, read_report, wilson_interval
 from rth_client.operator import ScriptedOperator
 from rth_client.run import run_episode
 from rth_client.session import StreamingSession
 from rth_client.sim import TabletopEnv
 from rth_client.stubs import load
+from rth_client.testing import running_server
 
 pb, _ = load()
 
@@ -67,10 +70,24 @@ def test_rth_eval_writes_a_report(server, tmp_path, capsys):
     assert all(e["steps"] <= 4 for e in report["episodes"])
     assert row["latency_p50_ms"] <= row["latency_p99_ms"]
     assert report["trained"] is True
+    assert report["mode"] == "async", "no --mode: the shipped checkpoint's default"
     reaches = sorted(e["reach_cm"] for e in report["episodes"])
     assert 0 < reaches[0] and reaches[-1] < 60
     assert row["reach_cm_median"] == pytest.approx((reaches[0] + reaches[1]) / 2)
     assert "| pick the red cube |" in capsys.readouterr().out
+
+
+def test_without_mode_a_current_target_checkpoint_is_evaluated_sync(tmp_path):
+    checkpoint = repo_root() / "models" / "checkpoints" / "rth-tabletop-motion-current"
+    with running_server(tmp_path, ("--checkpoint", str(checkpoint))) as client:
+        assert client.model_info().default_mode == pb.QUERYING_MODE_SYNC
+        out = tmp_path / "eval.json"
+        assert main(["--server", client.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "3", "--json", str(out)]) == 0
+        metrics = urllib.request.urlopen(f"{client.http_url}/metrics", timeout=10).read().decode()
+    report = json.loads(out.read_text())
+    assert report["mode"] == "sync" and "(sync" in report["label"]
+    steps = {mode: sum(float(line.split()[-1]) for line in metrics.splitlines() if line.startswith(f'rth_step_duration_seconds_count{{mode="{mode}"}}')) for mode in ("sync", "async")}
+    assert steps["sync"] == report["episodes"][0]["steps"] and steps["async"] == 0, steps
 
 
 @pytest.mark.parametrize("forecast", [True, False])

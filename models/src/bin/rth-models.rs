@@ -232,9 +232,11 @@ struct TrainArgs {
     action_delay: usize,
     /// The motion query's target for a frame: next (the next step's motion,
     /// for asynchronous querying) or current (the frame's own step's, for
-    /// synchronous querying: serve with mode sync). Recorded in the checkpoint.
-    #[arg(long, default_value = "next")]
-    motion_target: String,
+    /// synchronous querying: the server's default mode for it is sync).
+    /// Recorded in the checkpoint. Default: that of the --init checkpoint or
+    /// the resumed run, else next.
+    #[arg(long)]
+    motion_target: Option<String>,
     /// Share of demonstration steps whose action query is conditioned on the
     /// previous step's labeled motion (what a lagging motion query gives), so
     /// it learns to act on the frame when the motion is stale. Recorded in
@@ -266,8 +268,10 @@ struct TrainArgs {
     /// The motion query's label for a corrected frame: next (the next step's
     /// correction when it was corrected too, as asynchronous querying uses the
     /// motion one step later) or steered (the frame's own correction).
-    #[arg(long, default_value = "next")]
-    correction_labels: String,
+    /// Default: the one that matches the motion target (next for next,
+    /// steered for current).
+    #[arg(long)]
+    correction_labels: Option<String>,
     #[arg(long, env = "RTH_MODEL_THREADS", default_value_t = default_threads())]
     threads: usize,
 }

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use image::imageops::FilterType;
 use serde::{Deserialize, Serialize};
 
-use crate::config::CorrectionData;
+use crate::config::{CorrectionData, MotionTarget};
 use crate::corrections::{read_corrections, CorrectionKind, CorrectionRecord};
 use crate::error::{ModelError, Result};
 use crate::image_input::{decode_frame, Frame};
@@ -95,6 +95,15 @@ pub enum MotionLabels {
 }
 
 impl MotionLabels {
+    /// The labels that match what the motion query learns: the next step's
+    /// correction for a `next` target, the frame's own for a `current` one.
+    pub fn for_target(target: MotionTarget) -> Self {
+        match target {
+            MotionTarget::Next => Self::NextStep,
+            MotionTarget::Current => Self::Steered,
+        }
+    }
+
     pub fn parse(text: &str) -> Result<Self> {
         match text {
             "next" | "next_step" => Ok(Self::NextStep),

@@ -573,6 +573,28 @@ fn read_checkpoint(dir: &Path) -> Result<(CheckpointConfig, HashMap<String, Tens
     Ok((config, weights, tokenizer_json))
 }
 
+/// The motion target a run trains for when none is asked for: that of the run
+/// it resumes (`resume` in `out`) or of the checkpoint it starts from
+/// (`init`), else `next`.
+pub fn inherited_motion_target(
+    out: &Path,
+    resume: bool,
+    init: Option<&Path>,
+) -> Result<MotionTarget> {
+    let parent = if resume {
+        resumable_dir(out)
+    } else {
+        init.map(Path::to_path_buf)
+    };
+    let Some(dir) = parent else {
+        return Ok(MotionTarget::Next);
+    };
+    let (config, _, _) = read_checkpoint(&dir)?;
+    Ok(config
+        .training_run
+        .map_or(MotionTarget::Next, |r| r.motion_target))
+}
+
 fn resumable_dir(out: &Path) -> Option<PathBuf> {
     let last = out.join(LAST_DIR);
     let old = last.with_extension("old");

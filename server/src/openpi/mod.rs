@@ -31,8 +31,8 @@ const CLOSE_LINGER: std::time::Duration = std::time::Duration::from_secs(1);
 #[derive(Debug, Clone)]
 pub struct OpenpiConfig {
     pub keys: ObservationKeys,
-    /// Used when an observation names no `mode`.
-    pub mode: Mode,
+    /// Used when an observation names no `mode`; `None`: the checkpoint's default.
+    pub mode: Option<Mode>,
 }
 
 #[derive(Clone)]
@@ -79,7 +79,15 @@ fn metadata(s: &OpenpiState, session_id: &str) -> Value {
         ("action_dim", Value::from(dims.len() as u64)),
         ("action_horizon", Value::from(1u64)),
         ("image_size", Value::from(model.image_size as u64)),
-        ("mode", Value::from(s.config.mode.name())),
+        (
+            "mode",
+            Value::from(
+                s.config
+                    .mode
+                    .unwrap_or_else(|| Mode::default_for(&s.app.policy))
+                    .name(),
+            ),
+        ),
         ("image_keys", strings(&s.config.keys.image)),
         ("prompt_key", Value::from(s.config.keys.prompt.as_str())),
         ("state_keys", strings(&s.config.keys.state)),
@@ -133,7 +141,7 @@ async fn step(s: &OpenpiState, session_id: &str, bytes: &[u8]) -> Result<Value, 
         episode_id,
         task: prompt,
         frame: Some(frame),
-        mode: mode.unwrap_or(s.config.mode),
+        mode: mode.or(s.config.mode),
         client_time_unix_us: 0,
         resume: None,
         state,

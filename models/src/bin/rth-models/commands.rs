@@ -11,14 +11,12 @@ use anyhow::{Context, Result};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use rth_models::config::MotionTarget;
-use rth_models::eval::{
-    basic_motions, forced_motions, offline_report, trained_motion_target, ForcedRow, OfflineReport,
-};
+use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow, OfflineReport};
 use rth_models::threads::model_thread_pool;
 use rth_models::training::corrections::{CorrectionQueries, MotionLabels};
 use rth_models::training::examples::{Augmentation, Examples};
 use rth_models::training::{curve::write_curve, read_log, train as run_training};
-use rth_models::training::{Progress, TrainOptions, LOG_FILE};
+use rth_models::training::{inherited_motion_target, Progress, TrainOptions, LOG_FILE};
 use rth_models::{load_policy_dir_as, Policy};
 use serde_json::json;
 
@@ -41,6 +39,14 @@ pub fn train(args: TrainArgs) -> Result<()> {
     let name = match &args.name {
         Some(name) => name.clone(),
         None => default_run_name(&args)?,
+    };
+    let motion_target = match &args.motion_target {
+        Some(text) => MotionTarget::parse(text)?,
+        None => inherited_motion_target(&args.out, args.resume, args.init.as_deref())?,
+    };
+    let correction_labels = match &args.correction_labels {
+        Some(text) => MotionLabels::parse(text)?,
+        None => MotionLabels::for_target(motion_target),
     };
     let opts = TrainOptions {
         datasets: args.data.clone(),
@@ -72,7 +78,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         state: args.state,
         keypoints: args.keypoints,
         action_delay: args.action_delay,
-        motion_target: MotionTarget::parse(&args.motion_target)?,
+        motion_target,
         motion_jitter: args.motion_jitter,
         resume: args.resume,
         init: args.init.clone(),
@@ -83,7 +89,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
             .map(CorrectionQueries::parse)
             .transpose()?,
         correction_weight: args.correction_weight,
-        correction_labels: MotionLabels::parse(&args.correction_labels)?,
+        correction_labels,
         command: std::env::args()
             .map(|a| if a.contains(' ') { format!("'{a}'") } else { a })
             .collect::<Vec<_>>()
@@ -263,7 +269,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         &rth,
         include_failed,
         action_delay,
-        trained_motion_target(&rth),
+        rth.motion_target(),
         |_| {},
     )?;
     let idx = spread(examples.all.len(), max_steps);
