@@ -202,14 +202,7 @@ async fn corrections_steer_paligemma_and_are_recorded() {
 async fn http_serves_paligemma() {
     let t = start().await;
     let http = reqwest::Client::new();
-    let model: serde_json::Value = http
-        .get(t.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = t.get_json("/v1/model").await;
     assert_eq!(model["backend"], "paligemma");
     assert_eq!(model["trained"], false);
     for mode in ["async", "sync", "flat"] {

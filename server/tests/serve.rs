@@ -254,14 +254,7 @@ async fn a_step_naming_no_mode_runs_in_the_checkpoints_default_mode() {
     );
 
     let http = reqwest::Client::new();
-    let model: serde_json::Value = http
-        .get(t.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = t.get_json("/v1/model").await;
     assert_eq!(model["default_mode"], "sync");
     let body: serde_json::Value = http
         .post(t.url("/v1/sessions/h-unset/step"))
@@ -576,14 +569,7 @@ async fn http_steps_corrections_and_info() {
         assert_eq!(r.status(), 200);
         assert_eq!(r.text().await.unwrap(), body, "{path}");
     }
-    let model: serde_json::Value = http
-        .get(t.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model = t.get_json("/v1/model").await;
     assert_eq!(model["trained"], true);
     assert_eq!(model["default_mode"], "async", "the shipped checkpoint's");
 

@@ -40,6 +40,17 @@ impl TestServer {
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{}", self.server.http_addr, path)
     }
+
+    /// The JSON body of `GET path` over HTTP.
+    #[allow(dead_code)]
+    pub async fn get_json(&self, path: &str) -> serde_json::Value {
+        reqwest::get(self.url(path))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
 }
 
 /// GetModel from a fresh plaintext gRPC client of `addr`, with either
