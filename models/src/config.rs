@@ -129,9 +129,19 @@ impl ArchConfig {
         }
     }
 
+    /// `tiny` with 8 px patches: 144 patches of the 96 px frame, a cube about
+    /// 1.5 patches wide (issue #32's "see the objects").
+    pub fn tiny_p8(vocab_size: usize) -> Self {
+        Self {
+            patch_size: 8,
+            ..Self::tiny(vocab_size)
+        }
+    }
+
     pub fn by_name(preset: &str, vocab_size: usize) -> Option<Self> {
         match preset {
             "tiny" => Some(Self::tiny(vocab_size)),
+            "tiny-p8" => Some(Self::tiny_p8(vocab_size)),
             "small" => Some(Self::small(vocab_size)),
             _ => None,
         }
@@ -447,6 +457,15 @@ mod tests {
             max_motion_tokens: 10,
             training_run: None,
         }
+    }
+
+    #[test]
+    fn presets_are_found_by_name() {
+        assert_eq!(ArchConfig::by_name("tiny", 300).unwrap().patch_tokens(), 64);
+        let p8 = ArchConfig::by_name("tiny-p8", 300).unwrap();
+        assert_eq!((p8.patch_size, p8.patch_tokens()), (8, 144));
+        assert_eq!(p8.width, ArchConfig::tiny(300).width);
+        assert!(ArchConfig::by_name("huge", 300).is_none());
     }
 
     #[test]

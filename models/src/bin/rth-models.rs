@@ -32,7 +32,7 @@ enum Command {
     Init {
         #[arg(long)]
         out: PathBuf,
-        /// Architecture preset: tiny or small.
+        /// Architecture preset: tiny, tiny-p8 (8 px patches) or small.
         #[arg(long, default_value = "tiny")]
         preset: String,
         /// Action space: tabletop (8 dims), mobile (10 dims) or metaworld (5 dims).
@@ -178,6 +178,7 @@ struct TrainArgs {
     /// rth-tabletop or rth-metaworld-mt10, with -flat for --flat).
     #[arg(long)]
     name: Option<String>,
+    /// Architecture preset of a run from scratch: tiny, tiny-p8 (8 px patches) or small.
     #[arg(long, default_value = "tiny")]
     preset: String,
     #[arg(long, default_value_t = 6000)]
