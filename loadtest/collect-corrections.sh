@@ -26,6 +26,7 @@ ENV="${ENV:-tabletop}"
 RTH_MODE="${RTH_MODE:-async}"
 COLLECT="${COLLECT:-rth flat}"
 case "$RTH_MODE" in async | sync) ;; *) echo "RTH_MODE is async or sync, not $RTH_MODE" >&2; exit 2 ;; esac
+[ -n "${COLLECT// /}" ] || { echo "COLLECT is empty; name rth and/or flat" >&2; exit 2; }
 for name in $COLLECT; do
   case "$name" in rth | flat) ;; *) echo "COLLECT names rth and/or flat, not $name" >&2; exit 2 ;; esac
 done
