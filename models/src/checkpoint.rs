@@ -372,8 +372,9 @@ pub fn fresh_config(opts: &InitOptions) -> Result<(CheckpointConfig, String)> {
         keypoints: opts.keypoints,
         ..ArchConfig::by_name(&opts.preset, tokenizer.vocab_size()).ok_or_else(|| {
             ModelError::InvalidConfig(format!(
-                "unknown preset {:?}; use tiny, tiny-p8 or small",
-                opts.preset
+                "unknown preset {:?}; use {}",
+                opts.preset,
+                ArchConfig::PRESETS
             ))
         })?
     };

@@ -39,6 +39,17 @@ pub struct ArchConfig {
     /// their coordinates together form one more image-side token. 0: none.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub keypoints: usize,
+    /// A patch-wise stem (the hierarchical-MLP stem of Touvron et al. 2022,
+    /// a stack of convolutions whose kernel equals their stride): each
+    /// patch's cells of `stem_cell` px go through one shared linear map and
+    /// the activation, and the patch embedding mixes the cells' features.
+    /// It sees colour edges inside a patch at the cost of no extra tokens.
+    /// 0: the patch embedding reads the pixels directly.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stem_cell: usize,
+    /// Features per stem cell (with `stem_cell > 0`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stem_channels: usize,
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -97,6 +108,8 @@ impl ArchConfig {
             activation: Activation::QuickGelu,
             state_dim: 0,
             keypoints: 0,
+            stem_cell: 0,
+            stem_channels: 0,
         }
     }
 
@@ -138,10 +151,34 @@ impl ArchConfig {
         }
     }
 
+    /// `tiny` with a patch-wise stem of 4 px cells, 64 features each: still
+    /// 64 patches of 12 px, each embedded from its 3×3 cells' features.
+    pub fn tiny_stem(vocab_size: usize) -> Self {
+        Self {
+            stem_cell: 4,
+            stem_channels: 64,
+            ..Self::tiny(vocab_size)
+        }
+    }
+
+    /// `tiny` with a finer stem: 2 px cells, 32 features each (6×6 per patch).
+    pub fn tiny_stem2(vocab_size: usize) -> Self {
+        Self {
+            stem_cell: 2,
+            stem_channels: 32,
+            ..Self::tiny(vocab_size)
+        }
+    }
+
+    /// The preset names [`Self::by_name`] knows, for messages.
+    pub const PRESETS: &'static str = "tiny, tiny-p8, tiny-stem, tiny-stem2 or small";
+
     pub fn by_name(preset: &str, vocab_size: usize) -> Option<Self> {
         match preset {
             "tiny" => Some(Self::tiny(vocab_size)),
             "tiny-p8" => Some(Self::tiny_p8(vocab_size)),
+            "tiny-stem" => Some(Self::tiny_stem(vocab_size)),
+            "tiny-stem2" => Some(Self::tiny_stem2(vocab_size)),
             "small" => Some(Self::small(vocab_size)),
             _ => None,
         }
@@ -149,6 +186,23 @@ impl ArchConfig {
 
     pub fn patch_tokens(&self) -> usize {
         (self.image_size / self.patch_size).pow(2)
+    }
+
+    /// Stem cells along a patch's side (0 without a stem).
+    pub fn stem_cells_per_side(&self) -> usize {
+        if self.stem_cell == 0 {
+            0
+        } else {
+            self.patch_size / self.stem_cell
+        }
+    }
+
+    /// Inputs of the patch embedding: a patch's pixels, or its stem cells' features.
+    pub fn patch_embed_inputs(&self) -> usize {
+        match self.stem_cell {
+            0 => 3 * self.patch_size * self.patch_size,
+            _ => self.stem_cells_per_side().pow(2) * self.stem_channels,
+        }
     }
 
     /// Positions a frame contributes to the encoder: its patches, plus the
@@ -202,6 +256,21 @@ impl ArchConfig {
         }
         if self.keypoints > 256 {
             return bad("architecture.keypoints must be <= 256".into());
+        }
+        match (self.stem_cell, self.stem_channels) {
+            (0, 0) => {}
+            (0, _) => return bad("architecture.stem_channels needs stem_cell > 0".into()),
+            (_, 0) => return bad("architecture.stem_cell needs stem_channels > 0".into()),
+            (cell, _) if !self.patch_size.is_multiple_of(cell) => {
+                return bad(format!(
+                    "architecture.stem_cell {cell} does not divide patch_size {}",
+                    self.patch_size
+                ))
+            }
+            (_, channels) if channels > 1024 => {
+                return bad("architecture.stem_channels must be <= 1024".into())
+            }
+            _ => {}
         }
         if !(self.layer_norm_eps > 0.0 && self.layer_norm_eps < 1.0) {
             return bad("architecture.layer_norm_eps must be in (0, 1)".into());
@@ -465,6 +534,12 @@ mod tests {
         let p8 = ArchConfig::by_name("tiny-p8", 300).unwrap();
         assert_eq!((p8.patch_size, p8.patch_tokens()), (8, 144));
         assert_eq!(p8.width, ArchConfig::tiny(300).width);
+        let stem = ArchConfig::by_name("tiny-stem", 300).unwrap();
+        assert_eq!((stem.patch_tokens(), stem.stem_cells_per_side()), (64, 3));
+        assert_eq!(stem.patch_embed_inputs(), 9 * 64);
+        let stem2 = ArchConfig::by_name("tiny-stem2", 300).unwrap();
+        assert_eq!(stem2.patch_embed_inputs(), 36 * 32);
+        assert_eq!(ArchConfig::tiny(300).patch_embed_inputs(), 3 * 12 * 12);
         assert!(ArchConfig::by_name("huge", 300).is_none());
     }
 
@@ -489,6 +564,16 @@ mod tests {
         let mut c = cfg();
         c.image.std[1] = 0.0;
         assert!(c.validate().unwrap_err().to_string().contains("channel 1"));
+        for (cell, channels, field) in [
+            (5, 64, "stem_cell 5"),
+            (0, 8, "stem_channels"),
+            (4, 0, "stem_cell"),
+        ] {
+            let mut c = cfg();
+            (c.architecture.stem_cell, c.architecture.stem_channels) = (cell, channels);
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(field), "{err}");
+        }
         let err = CheckpointConfig::from_json("{\"name\": 3}")
             .unwrap_err()
             .to_string();

@@ -69,15 +69,17 @@ def step_result(r) -> StepResult:
     )
 
 
-def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None, operator_action=None):
-    """`state`: the robot state when the frame was taken, in the model's
+def step_request(frame, task: str, session_id: str, episode_id: str = "", mode: str | None = None, period: int = 0, state=None, operator_action=None):
+    """`mode`: a key of MODES, or None for the checkpoint's default (`default_mode`).
+    `state`: the robot state when the frame was taken, in the model's
     `state_names` order (`model_info()`); a checkpoint that reads one needs it.
     `operator_action`: the action a teleoperator executes at this step instead
     of the policy's; the server records it with the frame."""
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)}")
+    if mode is not None and mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; use one of {sorted(MODES)} or None for the checkpoint's default")
+    wire_mode = pb.QUERYING_MODE_UNSPECIFIED if mode is None else MODES[mode]
     return pb.StepRequest(
-        session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=MODES[mode], period=period,
+        session_id=session_id, episode_id=episode_id, task=task, frame=encode_frame(frame), mode=wire_mode, period=period,
         state=encode_vector("state", state), operator_action=encode_vector("operator_action", operator_action),
     )
 
@@ -161,7 +163,7 @@ class RthClient:
     def remember(self, response):
         self.states[response.session_id] = response.state
 
-    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str = "async", period: int = 0, state=None, operator_action=None) -> StepResult:
+    def step(self, frame, task: str, session_id: str, episode_id: str = "", mode: str | None = None, period: int = 0, state=None, operator_action=None) -> StepResult:
         start = time.perf_counter()
         request = self.with_resume(step_request(frame, task, session_id, episode_id, mode, period, state, operator_action))
         r = self._call(self.stub.Step, request, session_id)

@@ -77,7 +77,7 @@ def run_episode(
     seed: int,
     session_id: str,
     episode_id: str,
-    mode: str = "async",
+    mode: str | None = None,
     max_steps: int = 60,
     hz: float = 0.0,
     overlap: bool = True,

@@ -25,7 +25,7 @@ _END = object()
 
 
 class StreamingSession:
-    def __init__(self, client: RthClient, session_id: str, task: str, episode_id: str = "", mode: str = "async", period: int = 0):
+    def __init__(self, client: RthClient, session_id: str, task: str, episode_id: str = "", mode: str | None = None, period: int = 0):
         self.client = client
         self.session_id, self.task, self.episode_id = session_id, task, episode_id
         self.mode, self.period = mode, period

@@ -83,11 +83,15 @@ def test_without_mode_a_current_target_checkpoint_is_evaluated_sync(tmp_path):
         assert client.model_info().default_mode == pb.QUERYING_MODE_SYNC
         out = tmp_path / "eval.json"
         assert main(["--server", client.target, "--episodes", "1", "--task", "pick the red cube", "--max-steps", "3", "--json", str(out)]) == 0
+        env = TabletopEnv(image_size=client.model_info().image_size)
+        frame = env.reset("pick the red cube", 0)
+        client.step(frame, "pick the red cube", "library-call", state=env.proprio())
         metrics = urllib.request.urlopen(f"{client.http_url}/metrics", timeout=10).read().decode()
     report = json.loads(out.read_text())
     assert report["mode"] == "sync" and "(sync" in report["label"]
     steps = {mode: sum(float(line.split()[-1]) for line in metrics.splitlines() if line.startswith(f'rth_step_duration_seconds_count{{mode="{mode}"}}')) for mode in ("sync", "async")}
-    assert steps["sync"] == report["episodes"][0]["steps"] and steps["async"] == 0, steps
+    # The eval's steps, and the one library step that named no mode either.
+    assert steps["sync"] == report["episodes"][0]["steps"] + 1 and steps["async"] == 0, steps
 
 
 @pytest.mark.parametrize("forecast", [True, False])

@@ -32,7 +32,8 @@ enum Command {
     Init {
         #[arg(long)]
         out: PathBuf,
-        /// Architecture preset: tiny, tiny-p8 (8 px patches) or small.
+        /// Architecture preset: tiny, tiny-p8 (8 px patches), tiny-stem / tiny-stem2
+        /// (a patch-wise stem of 4 / 2 px cells) or small.
         #[arg(long, default_value = "tiny")]
         preset: String,
         /// Action space: tabletop (8 dims), mobile (10 dims) or metaworld (5 dims).
@@ -178,7 +179,8 @@ struct TrainArgs {
     /// rth-tabletop or rth-metaworld-mt10, with -flat for --flat).
     #[arg(long)]
     name: Option<String>,
-    /// Architecture preset of a run from scratch: tiny, tiny-p8 (8 px patches) or small.
+    /// Architecture preset of a run from scratch: tiny, tiny-p8 (8 px patches),
+    /// tiny-stem / tiny-stem2 (a patch-wise stem of 4 / 2 px cells) or small.
     #[arg(long, default_value = "tiny")]
     preset: String,
     #[arg(long, default_value_t = 6000)]

@@ -21,7 +21,7 @@ use crate::config::ArchConfig;
 use crate::error::{ModelError, Result};
 use crate::nn::{
     additive_mask, attention, embedding_table, lookup, merge_heads, single_query_attention,
-    softmax_last_dim, split_heads, Kernels, LayerNorm, Linear, Mlp,
+    softmax_last_dim, split_heads, Activation, Kernels, LayerNorm, Linear, Mlp,
 };
 use crate::stats::{ModelStats, StatsSnapshot};
 
@@ -586,6 +586,46 @@ impl KeypointToken {
     }
 }
 
+/// The patch-wise stem ([`ArchConfig::stem_cell`]): the cells of each patch
+/// through one shared linear map and the activation.
+struct PatchStem {
+    cells: Linear,
+    cell: usize,
+    per_side: usize,
+    activation: Activation,
+}
+
+impl PatchStem {
+    fn new(vit_vb: &VarBuilder, cfg: &ArchConfig) -> candle_core::Result<Option<Self>> {
+        if cfg.stem_cell == 0 {
+            return Ok(None);
+        }
+        let cell = cfg.stem_cell;
+        Ok(Some(Self {
+            cells: Linear::new(vit_vb.pp("stem"), 3 * cell * cell, cfg.stem_channels)?,
+            cell,
+            per_side: cfg.stem_cells_per_side(),
+            activation: cfg.activation,
+        }))
+    }
+
+    /// Patches `[B, N, 3·P·P]` (channel, row, column) → `[B, N, R·R·C]`: the
+    /// R×R cells of each patch in row-major order, C features each.
+    fn forward(&self, patches: &Tensor, kernels: Kernels) -> candle_core::Result<Tensor> {
+        let (b, n, _) = patches.dims3()?;
+        let (r, c) = (self.per_side, self.cell);
+        let cells = patches
+            .reshape((b * n, 3, r, c, r, c))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b * n * r * r, 3 * c * c))?;
+        let features = self
+            .activation
+            .apply(&self.cells.forward(&cells)?, kernels)?;
+        features.reshape((b, n, ()))
+    }
+}
+
 /// The whole network.
 pub struct RthModel {
     cfg: ArchConfig,
@@ -593,6 +633,7 @@ pub struct RthModel {
     kernels: Kernels,
     device: Device,
     pixel_mean: Tensor,
+    stem: Option<PatchStem>,
     patch_embed: Linear,
     vit_positions: Tensor,
     state_token: Option<StateToken>,
@@ -615,13 +656,13 @@ impl RthModel {
     /// Builds the network from `vb` (loaded weights, or an initializer).
     pub fn new(cfg: &ArchConfig, vb: VarBuilder, kernels: Kernels) -> candle_core::Result<Self> {
         let d = cfg.width;
-        let patch_dim = 3 * cfg.patch_size * cfg.patch_size;
         let vit_vb = vb.pp("vit");
         let enc_vb = vb.pp("encoder");
         let dec_vb = vb.pp("decoder");
         Ok(Self {
             pixel_mean: pixel_mean(&vit_vb, cfg)?,
-            patch_embed: Linear::new(vit_vb.pp("patch_embed"), patch_dim, d)?,
+            stem: PatchStem::new(&vit_vb, cfg)?,
+            patch_embed: Linear::new(vit_vb.pp("patch_embed"), cfg.patch_embed_inputs(), d)?,
             vit_positions: embedding_table(vit_vb.clone(), cfg.patch_tokens(), d, "positions")?,
             state_token: StateToken::new(&vit_vb, cfg)?,
             keypoint_token: KeypointToken::new(&vit_vb, cfg)?,
@@ -743,9 +784,13 @@ impl RthModel {
     ) -> Result<Vec<Arc<ImageState>>> {
         let batch = pixels.dim(0)?;
         let centered = pixels.broadcast_sub(&self.pixel_mean)?;
+        let mut patches = self.patchify(&centered)?;
+        if let Some(stem) = &self.stem {
+            patches = stem.forward(&patches, self.kernels)?;
+        }
         let mut x = self
             .patch_embed
-            .forward(&self.patchify(&centered)?)?
+            .forward(&patches)?
             .broadcast_add(&self.vit_positions)?;
         if let (Some(token), Some(states)) = (&self.state_token, states) {
             x = Tensor::cat(&[&x, &token.forward(states)?], 1)?;
@@ -1005,8 +1050,14 @@ impl ArchConfig {
     pub fn encode_flops(&self) -> f64 {
         let n = self.image_tokens() as f64;
         let d = self.width as f64;
-        let patch =
-            2.0 * self.patch_tokens() as f64 * (3 * self.patch_size * self.patch_size) as f64 * d;
+        let patches = self.patch_tokens() as f64;
+        let cell_pixels = (3 * self.stem_cell * self.stem_cell) as f64;
+        let stem = 2.0
+            * patches
+            * self.stem_cells_per_side().pow(2) as f64
+            * cell_pixels
+            * self.stem_channels as f64;
+        let patch = stem + 2.0 * patches * self.patch_embed_inputs() as f64 * d;
         let layers = (self.vit_layers + self.encoder_layers) as f64 * self.block_flops(n, n);
         let proj = 2.0 * n * d * d;
         let cross = self.decoder_layers as f64 * 2.0 * n * d * 2.0 * d;
@@ -1126,6 +1177,73 @@ mod tests {
             (xy[0] - 0.75).abs() < 1e-3 && (xy[1] + 0.25).abs() < 1e-3,
             "{xy:?}"
         );
+    }
+
+    #[test]
+    fn the_stem_reads_each_cell_of_a_patch_in_row_major_order() {
+        let cfg = ArchConfig {
+            image_size: 4,
+            patch_size: 4,
+            stem_cell: 2,
+            stem_channels: 1,
+            ..ArchConfig::tiny(300)
+        };
+        let dev = Device::Cpu;
+        // One feature per cell: its green top-left pixel (index 1·4 of channel, row, column).
+        let mut weight = vec![0f32; 12];
+        weight[4] = 1.0;
+        let vb = VarBuilder::from_tensors(
+            std::collections::HashMap::from([
+                (
+                    "stem.weight".to_string(),
+                    Tensor::from_vec(weight, (12, 1), &dev).unwrap(),
+                ),
+                (
+                    "stem.bias".to_string(),
+                    Tensor::zeros(1, DType::F32, &dev).unwrap(),
+                ),
+            ]),
+            DType::F32,
+            &dev,
+        );
+        let stem = PatchStem::new(&vb, &cfg).unwrap().unwrap();
+        // A 4×4 frame of one patch, green only at pixel (row 2, column 0): the
+        // top-left pixel of the cell in row 1, column 0, i.e. the third cell.
+        let mut pixels = vec![0f32; 3 * 16];
+        pixels[16 + 2 * 4] = 2.0;
+        let patches = Tensor::from_vec(pixels, (1, 1, 48), &dev).unwrap();
+        let features: Vec<f32> = stem
+            .forward(&patches, Kernels::Fused)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let expected = 2.0 / (1.0 + (-1.702f32 * 2.0).exp()) * 1.0;
+        assert_eq!(features.len(), 4);
+        assert!(
+            features[0] == 0.0 && features[1] == 0.0 && features[3] == 0.0,
+            "{features:?}"
+        );
+        assert!((features[2] - expected).abs() < 1e-3, "{features:?}");
+    }
+
+    #[test]
+    fn a_stem_model_keeps_the_patch_count() {
+        let cfg = ArchConfig {
+            stem_cell: 3,
+            stem_channels: 8,
+            ..ArchConfig::micro(300)
+        };
+        let weights = seeded_weights(&cfg, 5).unwrap();
+        assert_eq!(weights["vit.stem.weight"].dims(), [27, 8]);
+        assert_eq!(weights["vit.patch_embed.weight"].dims(), [4 * 8, 32]);
+        let vb = VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu);
+        let model = RthModel::new(&cfg, vb, Kernels::Fused).unwrap();
+        let pixels = Tensor::rand(0f32, 1.0, (2, 3, 24, 24), &Device::Cpu).unwrap();
+        let images = model.encode_images(&pixels, None).unwrap();
+        assert_eq!(images[0].image_tokens(), 16);
+        assert_ne!(cross_keys(&images[0]), cross_keys(&images[1]));
     }
 
     #[test]
