@@ -190,11 +190,7 @@ impl ArchConfig {
 
     /// Stem cells along a patch's side (0 without a stem).
     pub fn stem_cells_per_side(&self) -> usize {
-        if self.stem_cell == 0 {
-            0
-        } else {
-            self.patch_size / self.stem_cell
-        }
+        self.patch_size.checked_div(self.stem_cell).unwrap_or(0)
     }
 
     /// Inputs of the patch embedding: a patch's pixels, or its stem cells' features.

@@ -12,12 +12,21 @@ use rth_models::{ArchConfig, RthModel};
 
 /// A small model with differentiable kernels whose weights live in the returned map.
 fn small_trainable_model(max_prompt_len: usize) -> (PolicyTokenizer, ArchConfig, VarMap, RthModel) {
+    small_trainable_model_with(max_prompt_len, |_| {})
+}
+
+/// [`small_trainable_model`] with `change` applied to its architecture.
+fn small_trainable_model_with(
+    max_prompt_len: usize,
+    change: impl FnOnce(&mut ArchConfig),
+) -> (PolicyTokenizer, ArchConfig, VarMap, RthModel) {
     let tokenizer = PolicyTokenizer::from_bytes(build_tokenizer_json(256).as_bytes(), 256).unwrap();
-    let cfg = ArchConfig {
+    let mut cfg = ArchConfig {
         max_prompt_len,
         max_decode_len: 4,
         ..ArchConfig::micro(tokenizer.vocab_size())
     };
+    change(&mut cfg);
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let model = RthModel::new(&cfg, vb, Kernels::Differentiable).unwrap();
@@ -49,8 +58,19 @@ fn teacher_forced(
 
 #[test]
 fn one_optimizer_step_gives_every_parameter_a_gradient() {
+    every_parameter_learns_in_one_step(|_| {});
+}
+
+#[test]
+fn one_optimizer_step_gives_the_patch_stem_a_gradient() {
+    every_parameter_learns_in_one_step(|cfg| {
+        (cfg.stem_cell, cfg.stem_channels) = (3, 8);
+    });
+}
+
+fn every_parameter_learns_in_one_step(change: impl FnOnce(&mut ArchConfig)) {
     let dev = Device::Cpu;
-    let (tokenizer, cfg, varmap, model) = small_trainable_model(8);
+    let (tokenizer, cfg, varmap, model) = small_trainable_model_with(8, change);
 
     let pixels = Tensor::randn(0f32, 1.0, (2, 3, 24, 24), &dev).unwrap();
     // Prompts fill every prompt position so each positional row is used.
@@ -91,6 +111,8 @@ fn one_optimizer_step_gives_every_parameter_a_gradient() {
     assert!(vars.len() > 20, "{} parameters", vars.len());
     let mut names: Vec<&String> = vars.keys().collect();
     names.sort();
+    let stem = names.iter().any(|n| n.starts_with("vit.stem"));
+    assert_eq!(stem, cfg.stem_cell > 0, "{names:?}");
     for name in &names {
         let g = grads
             .get(vars[*name].as_tensor())
