@@ -1131,6 +1131,19 @@ mod tests {
         assert!(err.contains("state must be [2, 3]"), "{err}");
     }
 
+    /// A builder over exactly these named weights.
+    fn weights_of(named: Vec<(&str, Tensor)>) -> VarBuilder<'static> {
+        let weights = named
+            .into_iter()
+            .map(|(name, tensor)| (name.to_string(), tensor))
+            .collect();
+        VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu)
+    }
+
+    fn zeros(shape: impl Into<candle_core::Shape>) -> Tensor {
+        Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn a_keypoint_lands_on_the_pixel_its_colour_score_picks() {
         let cfg = ArchConfig {
@@ -1142,25 +1155,15 @@ mod tests {
         };
         let dev = Device::Cpu;
         // The keypoint scores red: 50 × the red channel.
-        let weights = std::collections::HashMap::from([
+        let vb = weights_of(vec![
             (
-                "keypoint_scores.weight".to_string(),
+                "keypoint_scores.weight",
                 Tensor::new(&[[50f32], [0.], [0.]], &dev).unwrap(),
             ),
-            (
-                "keypoint_scores.bias".to_string(),
-                Tensor::zeros(1, DType::F32, &dev).unwrap(),
-            ),
-            (
-                "keypoint_embed.weight".to_string(),
-                Tensor::zeros((2, 4), DType::F32, &dev).unwrap(),
-            ),
-            (
-                "keypoint_embed.bias".to_string(),
-                Tensor::zeros(4, DType::F32, &dev).unwrap(),
-            ),
+            ("keypoint_scores.bias", zeros(1)),
+            ("keypoint_embed.weight", zeros((2, 4))),
+            ("keypoint_embed.bias", zeros(4)),
         ]);
-        let vb = VarBuilder::from_tensors(weights, DType::F32, &dev);
         let token = KeypointToken::new(&vb, &cfg).unwrap().unwrap();
         // A 4×4 frame, red only at pixel (x 3, y 1).
         let mut pixels = vec![0f32; 3 * 16];
@@ -1192,20 +1195,13 @@ mod tests {
         // One feature per cell: its green top-left pixel (index 1·4 of channel, row, column).
         let mut weight = vec![0f32; 12];
         weight[4] = 1.0;
-        let vb = VarBuilder::from_tensors(
-            std::collections::HashMap::from([
-                (
-                    "stem.weight".to_string(),
-                    Tensor::from_vec(weight, (12, 1), &dev).unwrap(),
-                ),
-                (
-                    "stem.bias".to_string(),
-                    Tensor::zeros(1, DType::F32, &dev).unwrap(),
-                ),
-            ]),
-            DType::F32,
-            &dev,
-        );
+        let vb = weights_of(vec![
+            (
+                "stem.weight",
+                Tensor::from_vec(weight, (12, 1), &dev).unwrap(),
+            ),
+            ("stem.bias", zeros(1)),
+        ]);
         let stem = PatchStem::new(&vb, &cfg).unwrap().unwrap();
         // A 4×4 frame of one patch, green only at pixel (row 2, column 0): the
         // top-left pixel of the cell in row 1, column 0, i.e. the third cell.
