@@ -48,6 +48,12 @@ pub struct DatasetInfo {
     pub labeler: String,
     #[serde(default)]
     pub source: String,
+    /// Every recorded action is the expert's at the state shown, though a
+    /// policy drove (a DAgger collection): a failed episode's steps teach as
+    /// well as a successful one's, so training keeps them. A failed
+    /// demonstration teaches failure, so other datasets leave this false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub keep_failed_episodes: bool,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]

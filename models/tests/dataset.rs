@@ -209,3 +209,41 @@ fn a_closed_stdout_ends_the_cli_quietly_not_with_a_panic() {
         out.status
     );
 }
+
+#[test]
+fn training_keeps_failed_episodes_only_of_a_dataset_that_says_so() {
+    use rth_models::config::MotionTarget;
+    use rth_models::training::examples::Examples;
+
+    let policy = rth_models::load_policy_dir(
+        Path::new(rth_models::DEFAULT_CHECKPOINT_DIR),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let load = |dir: &Path| {
+        Examples::load(
+            &[dir.to_path_buf()],
+            &policy,
+            false,
+            0,
+            MotionTarget::Next,
+            |_| {},
+        )
+    };
+    let dir = copy_fixture();
+    let err = load(dir.path())
+        .err()
+        .expect("both fixture episodes failed");
+    assert!(
+        err.to_string().contains("no steps of successful episodes"),
+        "{err}"
+    );
+
+    edit(
+        &dir.path().join("meta/info.json"),
+        "\"chunks\"",
+        "\"keep_failed_episodes\": true,\n  \"chunks\"",
+    );
+    let examples = load(dir.path()).unwrap();
+    assert_eq!((examples.episodes.len(), examples.all.len()), (2, 6));
+}

@@ -2,7 +2,9 @@
 layout (Parquet with PNG frames), which rth-models reads in Rust.
 
     <root>/meta/info.json       format, fps, image size, action and state names,
-                                tasks, counts, the chunk files, the labeler used
+                                tasks, counts, the chunk files, the labeler used;
+                                keep_failed_episodes (true for a DAgger
+                                collection) makes training keep failed episodes
     <root>/meta/episodes.jsonl  one line per episode: index, task, seed, length,
                                 success, chunk
     <root>/data/chunk-NNN.parquet
@@ -34,6 +36,8 @@ import numpy as np
 from .cli import UsageError, friendly_errors, parser
 from .binaries import find_binary
 from .environments import ENVIRONMENTS, TABLETOP, Environment, add_env_args, resolve
+from .client import MODES, RthClient
+from .dagger import PolicyInTheLoop
 from .experts import Perturbation, run_expert, run_reactive_expert
 
 FORMAT = "rth-dataset/1"
@@ -146,18 +150,21 @@ def collect(
     expert: str | None = None,
     perturbation: Perturbation = Perturbation(),
     environment: Environment = TABLETOP,
+    policy=None,
 ) -> dict:
     """Records `episodes_per_task` expert episodes of each task of `environment`;
     returns meta/info.json's content. `expert` is one of `environment.experts`
     (default the first): on the tabletop "scripted" (waypoint generators) or
     "reactive" (a function of the current state, which alone can be
     perturbed); Meta-World's own scripted policies are reactive. `max_steps`
-    defaults to the environment's episode limit."""
+    defaults to the environment's episode limit. `policy` (a
+    `rth_client.dagger.PolicyInTheLoop`) makes a served policy drive instead,
+    with the reactive expert's actions recorded (DAgger)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm import tqdm
 
-    expert = expert or next(iter(environment.experts))
+    expert = expert or ("reactive" if policy is not None else next(iter(environment.experts)))
     max_steps = environment.max_steps if max_steps is None else max_steps
     unknown = [t for t in tasks if t not in environment.tasks]
     if unknown:
@@ -168,6 +175,10 @@ def collect(
         raise ValueError(f"expert: unknown {expert!r} (not a {environment.title} expert); known: {sorted(environment.experts)}")
     if expert == "scripted" and perturbation != Perturbation():
         raise ValueError("perturbation: only the reactive expert recovers from perturbed actions")
+    if policy is not None and (expert != "reactive" or perturbation != Perturbation()):
+        raise ValueError("policy: a policy-driven collection records the reactive expert's labels, unperturbed")
+    if policy is not None and policy.action_names != environment.action_names:
+        raise ValueError(f"policy: the served checkpoint's action space {policy.action_names} is not {environment.title}'s {environment.action_names}")
     if labeler.action_names != environment.action_names:
         raise ValueError(f"the labeler's action space {labeler.action_names} is not {environment.title}'s {environment.action_names}")
     root = Path(root)
@@ -193,7 +204,9 @@ def collect(
 
     bar = tqdm(total=len(jobs), desc="collecting", unit="ep", disable=not progress)
     for index, (task, ep_seed) in enumerate(jobs):
-        if expert == "reactive":
+        if policy is not None:
+            ep = policy.run(env, task, ep_seed, max_steps)
+        elif expert == "reactive":
             ep = run_reactive_expert(env, task, ep_seed, max_steps=max_steps, perturbation=perturbation, speed_limit=environment.speed_limit)
         else:
             ep = run_expert(env, task, ep_seed, max_steps=max_steps)
@@ -222,10 +235,13 @@ def collect(
         "total_episodes": len(episodes),
         "total_frames": total_frames,
         "chunks": chunks,
-        "source": environment.experts[expert] + _perturbation_note(perturbation),
+        "source": policy.describe() if policy is not None else environment.experts[expert] + _perturbation_note(perturbation),
         "labeler": labeler.description,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
+    if policy is not None:
+        # The expert labeled every state, so a failed rollout's steps teach too.
+        info["keep_failed_episodes"] = True
     lines = "".join(json.dumps(e) + "\n" for e in episodes)
     _write_atomically(root / "meta" / "episodes.jsonl", lambda p: p.write_text(lines))
     _write_atomically(root / "meta" / "info.json", lambda p: p.write_text(json.dumps(info, indent=2) + "\n"))
@@ -282,6 +298,9 @@ def main(argv=None) -> int:
     ap.add_argument("--expert", choices=sorted({x for e in ENVIRONMENTS.values() for x in e.experts}), help="which experts demonstrate (default: tabletop scripted, Meta-World its own policies, which are reactive)")
     ap.add_argument("--perturb-scale", type=float, default=0.0, help="reactive expert: noise on executed x/y/z moves, in speed limits")
     ap.add_argument("--perturb-prob", type=float, default=0.0, help="reactive expert: share of steps perturbed")
+    ap.add_argument("--policy", help="DAgger: the served policy at this gRPC address (host:port) drives, and the reactive expert's action at each state it visits is recorded")
+    ap.add_argument("--policy-mode", choices=sorted(MODES), help="with --policy: its querying mode (default: the checkpoint's)")
+    ap.add_argument("--expert-share", type=float, default=0.0, help="with --policy: share of steps on which the expert's action is executed instead (DAgger's beta)")
     args = ap.parse_args(argv)
     try:
         perturbation = Perturbation(scale=args.perturb_scale, prob=args.perturb_prob)
@@ -289,6 +308,14 @@ def main(argv=None) -> int:
         raise UsageError(f"--perturb-scale/--perturb-prob: {e}") from None
     if args.expert == "scripted" and perturbation != Perturbation():
         raise UsageError("--perturb-scale/--perturb-prob need --expert reactive: only it recovers from perturbed actions")
+    if args.policy is None and (args.policy_mode is not None or args.expert_share != 0.0):
+        raise UsageError("--policy-mode and --expert-share go with --policy")
+    if args.policy is not None:
+        if args.expert == "scripted" or perturbation != Perturbation():
+            raise UsageError("--policy: the reactive expert labels the states the policy visits; drop --expert scripted and --perturb-*")
+        if not 0.0 <= args.expert_share <= 1.0:
+            raise UsageError(f"--expert-share must be within 0..1, got {args.expert_share}")
+        args.expert = "reactive"
     if args.env == "metaworld" and not (args.checkpoint or args.server):
         raise UsageError(
             "--env metaworld: label with a Meta-World checkpoint (--checkpoint models/checkpoints/rth-metaworld-mt10 "
@@ -296,7 +323,10 @@ def main(argv=None) -> int:
             "untrained one, whose labeler is the same"
         )
     labeler = ServerLabeler(args.server) if args.server else CliLabeler(checkpoint=args.checkpoint)
+    policy = None
     try:
+        if args.policy is not None:
+            policy = PolicyInTheLoop(RthClient(args.policy), args.policy_mode, args.expert_share)
         environment, tasks = resolve(labeler.action_names, args.env, args.tasks)
         if args.expert is not None and args.expert not in environment.experts:
             raise UsageError(f"--expert {args.expert}: {environment.title} has {sorted(environment.experts)}")
@@ -312,9 +342,12 @@ def main(argv=None) -> int:
             expert=args.expert,
             perturbation=perturbation,
             environment=environment,
+            policy=policy,
         )
     finally:
         labeler.close()
+        if policy is not None:
+            policy.client.close()
     ds = read(args.out)
     wins = sum(e["success"] for e in ds.episodes)
     print(f"wrote {info['total_episodes']} episodes ({info['total_frames']} frames, {wins} successful) to {args.out}")

@@ -65,7 +65,8 @@ pub struct Examples {
 
 impl Examples {
     /// Reads the datasets' successful episodes (failed demonstrations teach
-    /// failure) and tokenizes them with `policy`'s tokenizer, prompts and
+    /// failure), and every episode of a dataset that says
+    /// `keep_failed_episodes` (expert labels on a policy's rollouts), and tokenizes them with `policy`'s tokenizer, prompts and
     /// action tokenizer. Labels come from the datasets (the Rust labeler).
     /// `include_failed` keeps failed episodes too (for tiny test datasets).
     /// `action_delay` pairs each frame with the targets of the step that many
@@ -111,7 +112,7 @@ impl Examples {
             let good: HashMap<u64, &crate::dataset::EpisodeMeta> = dataset
                 .episodes
                 .iter()
-                .filter(|e| e.success || include_failed)
+                .filter(|e| e.success || include_failed || dataset.info.keep_failed_episodes)
                 .map(|e| (e.episode_index, e))
                 .collect();
             let mut by_episode: HashMap<u64, usize> = HashMap::new();

@@ -1,0 +1,66 @@
+"""Policy-visited states labeled by the expert (DAgger, Ross et al. 2011).
+
+A served policy drives the simulator; at every state the reactive expert says
+what it would do from there, and that is the action recorded. On a share
+`expert_share` of steps (DAgger's beta) the expert's own action is executed
+instead of the policy's, so the episode also reaches the later phases of a task
+that the policy alone would not. The data shows the states the policy itself
+gets into, with the way out of each, which demonstrations alone never do.
+
+Steps run in lockstep through one session per episode, in the policy's querying
+mode (async keeps the session's previous motion, as it does in `rth-eval`). An
+episode ends when the expert says the task is done (its action terminates), when
+the executed action terminates, or at `max_steps`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import numpy as np
+
+from .experts import ExpertEpisode
+
+
+class PolicyInTheLoop:
+    """Runs DAgger episodes against `client`'s policy in querying `mode`
+    (default: the checkpoint's)."""
+
+    def __init__(self, client, mode: str | None = None, expert_share: float = 0.0):
+        from .client import default_mode
+
+        if not (0.0 <= expert_share <= 1.0):
+            raise ValueError(f"expert_share must be within 0..1, got {expert_share}")
+        self.client, self.expert_share = client, expert_share
+        self.info = client.model_info()
+        self.mode = mode or default_mode(self.info)
+        self.action_names = [d.name for d in self.info.action_space]
+
+    def describe(self) -> str:
+        trained = "" if self.info.trained else " UNTRAINED"
+        return (
+            f"states visited by the served policy (checkpoint {self.info.name}{trained}, {self.mode} mode, lockstep), "
+            f"the expert's action executed on {self.expert_share:.0%} of steps; recorded actions are the reactive expert's "
+            "(rth_client.experts.expert_action_now) at each state (DAgger)"
+        )
+
+    def run(self, env, task: str, seed: int, max_steps: int) -> ExpertEpisode:
+        """One episode; `frames[t]`/`states[t]` are what the robot saw before step t,
+        `actions[t]` the expert's action there."""
+        rng = np.random.default_rng([seed, 0xDA66E5])
+        session = f"rth-collect-dagger-{os.getpid()}-{seed}"
+        episode_id = f"dagger-{seed}-{time.time_ns()}"
+        frames = [env.reset(task, seed)]
+        states, actions = [], []
+        while len(actions) < max_steps:
+            state = env.proprio()
+            expert = np.asarray(env.expert_action(), dtype=np.float64)
+            policy = self.client.step(frames[-1], task, session, episode_id, mode=self.mode, state=state).action
+            expert_moves = rng.random() < self.expert_share or expert[0] >= 0.5
+            executed = expert if expert_moves else np.asarray(policy, dtype=np.float64)
+            states.append(state)
+            actions.append(expert)
+            frames.append(env.step(executed))
+            if expert[0] >= 0.5 or executed[0] >= 0.5:
+                break
+        return ExpertEpisode(task, seed, env.success(), actions, frames, states)
