@@ -5,7 +5,7 @@
 //! MSE is over every action dimension after scaling each to [-1, 1] by its
 //! range, so a gripper error and an arm error weigh the same.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
 use candle_core::Device;
@@ -200,6 +200,46 @@ pub struct MotionAccuracy {
     /// Share of wrong answers that name the labeled motion one step before
     /// the target's: the query lags, continuing a motion the labels have left.
     pub wrong_answers_that_lag: f64,
+    /// `exact` per task, with its scored steps.
+    pub by_task: BTreeMap<String, TaskAccuracy>,
+    /// The most frequent wrong answers, most frequent first.
+    pub top_confusions: Vec<Confusion>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TaskAccuracy {
+    pub steps: usize,
+    pub exact: f64,
+}
+
+/// The motion query answered `answer` on `steps` steps labeled `label`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Confusion {
+    pub label: String,
+    pub answer: String,
+    pub steps: usize,
+}
+
+/// How many wrong (label, answer) pairs the report lists.
+const TOP_CONFUSIONS: usize = 8;
+
+/// The `n` most frequent (label, answer) pairs of `wrong`, ties in name order.
+fn most_frequent(wrong: &[(&str, &str)], n: usize) -> Vec<Confusion> {
+    let mut counts: BTreeMap<(&str, &str), usize> = BTreeMap::new();
+    for &pair in wrong {
+        *counts.entry(pair).or_default() += 1;
+    }
+    let mut pairs: Vec<_> = counts.into_iter().collect();
+    pairs.sort_by(|a, b| b.1.cmp(&a.1));
+    pairs
+        .into_iter()
+        .take(n)
+        .map(|((label, answer), steps)| Confusion {
+            label: label.into(),
+            answer: answer.into(),
+            steps,
+        })
+        .collect()
 }
 
 /// The motion query on the episodes' first frames. The arm starts at home in
@@ -296,6 +336,8 @@ pub fn offline_report(
     let predicted_before = predict_motions(rth, examples, &prev)?;
     let (mut exact, mut dom, mut changes, mut label_changes) = (0usize, 0usize, 0usize, 0usize);
     let (mut exact_at_transitions, mut wrong, mut lagging) = (0usize, 0usize, 0usize);
+    let mut wrong_pairs: Vec<(&str, &str)> = vec![];
+    let mut by_task: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     let motion_target = rth.motion_target();
     for ((p, before), &i) in predicted.iter().zip(&predicted_before).zip(idx) {
         let ex = &examples.all[i];
@@ -309,6 +351,12 @@ pub fn offline_report(
         exact += (p == want) as usize;
         exact_at_transitions += (transition && p == want) as usize;
         wrong += (p != want) as usize;
+        if p != want {
+            wrong_pairs.push((want.as_str(), p.as_str()));
+        }
+        let task = by_task.entry(ex.task.clone()).or_default();
+        task.0 += 1;
+        task.1 += (p == want) as usize;
         lagging += (p != want && p == earlier) as usize;
         dom += same_dominant(rth, p, want) as usize;
         changes += (p != before) as usize;
@@ -332,6 +380,14 @@ pub fn offline_report(
             exact_at_transitions: share(exact_at_transitions, label_changes),
             exact_within_motions: share(exact - exact_at_transitions, idx.len() - label_changes),
             wrong_answers_that_lag: share(lagging, wrong),
+            by_task: by_task
+                .into_iter()
+                .map(|(task, (steps, right))| {
+                    let exact = share(right, steps);
+                    (task, TaskAccuracy { steps, exact })
+                })
+                .collect(),
+            top_confusions: most_frequent(&wrong_pairs, TOP_CONFUSIONS),
         },
         first_frames,
     })
@@ -414,4 +470,38 @@ pub fn forced_motions(
         });
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_most_frequent_confusions_come_first_and_ties_in_name_order() {
+        let wrong = [
+            ("move arm up", "move arm left"),
+            ("stop", "close gripper"),
+            ("move arm up", "move arm left"),
+            ("move arm down", "stop"),
+            ("move arm up", "move arm left"),
+            ("stop", "close gripper"),
+        ];
+        let pair = |label: &str, answer: &str, steps| Confusion {
+            label: label.into(),
+            answer: answer.into(),
+            steps,
+        };
+        assert_eq!(
+            most_frequent(&wrong, 2),
+            vec![
+                pair("move arm up", "move arm left", 3),
+                pair("stop", "close gripper", 2)
+            ]
+        );
+        assert_eq!(most_frequent(&wrong, 8).len(), 3);
+        assert_eq!(
+            most_frequent(&wrong, 8)[2],
+            pair("move arm down", "stop", 1)
+        );
+    }
 }

@@ -730,6 +730,7 @@ mod runs {
             "| close gripper |",
             "(frame t → motion of step t+1)",
             "Exact where the labels change",
+            "Exact by task: ",
         ] {
             assert!(stdout.contains(row), "{row:?} missing from\n{stdout}");
         }
@@ -743,6 +744,27 @@ mod runs {
             + (1.0 - changes) * share("exact_within_motions");
         assert!((mixed - share("exact")).abs() < 1e-9, "{acc}");
         assert_eq!(acc["target"], "next");
+        let tasks = acc["by_task"].as_object().unwrap();
+        let steps: u64 = tasks.values().map(|t| t["steps"].as_u64().unwrap()).sum();
+        assert_eq!(steps, report["offline"]["steps"].as_u64().unwrap(), "{acc}");
+        let right: f64 = tasks
+            .values()
+            .map(|t| t["exact"].as_f64().unwrap() * t["steps"].as_f64().unwrap())
+            .sum();
+        assert!(
+            (right / steps as f64 - share("exact")).abs() < 1e-9,
+            "{acc}"
+        );
+        let confused: u64 = acc["top_confusions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["steps"].as_u64().unwrap())
+            .sum();
+        assert!(
+            confused as f64 <= (1.0 - share("exact")) * steps as f64 + 1e-9,
+            "{acc}"
+        );
     }
 
     mod corrections {

@@ -8,9 +8,10 @@ that the policy alone would not. The data shows the states the policy itself
 gets into, with the way out of each, which demonstrations alone never do.
 
 Steps run in lockstep through one session per episode, in the policy's querying
-mode (async keeps the session's previous motion, as it does in `rth-eval`). An
-episode ends when the expert says the task is done (its action terminates), when
-the executed action terminates, or at `max_steps`.
+mode (async keeps the session's previous motion, as it does in `rth-eval`). When
+the policy terminates and the expert would not, the expert's action runs instead, so
+the episode goes on past the policy's premature stop. An episode ends when the
+expert says the task is done (its action terminates) or at `max_steps`.
 """
 
 from __future__ import annotations
@@ -56,11 +57,13 @@ class PolicyInTheLoop:
             state = env.proprio()
             expert = np.asarray(env.expert_action(), dtype=np.float64)
             policy = self.client.step(frames[-1], task, session, episode_id, mode=self.mode, state=state).action
-            expert_moves = rng.random() < self.expert_share or expert[0] >= 0.5
+            # A terminate the expert would not give is a mistake like any other:
+            # recorded with the expert's action, which runs in its place.
+            expert_moves = rng.random() < self.expert_share or expert[0] >= 0.5 or policy[0] >= 0.5
             executed = expert if expert_moves else np.asarray(policy, dtype=np.float64)
             states.append(state)
             actions.append(expert)
             frames.append(env.step(executed))
-            if expert[0] >= 0.5 or executed[0] >= 0.5:
+            if expert[0] >= 0.5:
                 break
         return ExpertEpisode(task, seed, env.success(), actions, frames, states)

@@ -19,20 +19,41 @@ def env():
     e.close()
 
 
-def test_with_no_expert_steps_the_policy_drives_and_the_expert_labels_each_state(server, env):
-    seen = []  # what rth-eval's loop shows: each frame and the expert's action there
+def _dagger_against_the_policy_alone(server, env, task, seed, max_steps):
+    """Runs the policy alone (rth-eval's loop) and a DAgger episode with no expert
+    steps from the same scene; returns how the DAgger episode went on from the
+    first step either run could end at."""
+    seen = []  # each frame, the expert's action there, whether the policy terminated
     run_episode(
-        server, env, TASK, 3, "dagger-reference", "ref", mode="async", max_steps=12, overlap=False,
+        server, env, task, seed, f"dagger-reference-{task.replace(' ', '-')}-{seed}", f"ref-{seed}", mode="async", max_steps=max_steps, overlap=False,
         on_step=lambda frame, result: seen.append((frame.copy(), env.expert_action(), result.action[0] >= 0.5)),
     )
-    ep = PolicyInTheLoop(server, "async", expert_share=0.0).run(env, TASK, 3, max_steps=12)
+    ep = PolicyInTheLoop(server, "async", expert_share=0.0).run(env, task, seed, max_steps=max_steps)
     assert len(ep.frames) == len(ep.actions) + 1 == len(ep.states) + 1
-    # The policy's own trajectory, until the expert says done or the policy terminates.
     stop = next((i + 1 for i, (_, expert, terminated) in enumerate(seen) if expert[0] >= 0.5 or terminated), len(seen))
-    assert len(ep.actions) == stop > 1
-    for (frame, expert, _), recorded_frame, recorded in zip(seen, ep.frames, ep.actions):
-        assert np.array_equal(frame, recorded_frame)
-        assert np.array_equal(expert, recorded)
+    assert stop > 1
+    for (frame, expert, _), recorded_frame, recorded in zip(seen[:stop], ep.frames, ep.actions):
+        assert np.array_equal(frame, recorded_frame), "the policy's own trajectory"
+        assert np.array_equal(expert, recorded), "labeled by the expert"
+    expert_done, policy_terminated = seen[stop - 1][1][0] >= 0.5, seen[stop - 1][2]
+    if expert_done:
+        assert len(ep.actions) == stop
+        return "expert done"
+    if policy_terminated:
+        assert len(ep.actions) > stop, "a premature terminate does not end the episode"
+        return "went on past the policy's terminate"
+    assert len(ep.actions) == stop == max_steps
+    return "ran out of steps"
+
+
+def test_with_no_expert_steps_the_policy_drives_and_the_expert_labels_each_state(server, env):
+    _dagger_against_the_policy_alone(server, env, TASK, 3, max_steps=12)
+
+
+def test_a_premature_terminate_is_labeled_and_the_episode_goes_on(server, env):
+    # The shipped policy stops knock early in every evaluation episode.
+    outcomes = [_dagger_against_the_policy_alone(server, env, "knock the blue cylinder over", seed, max_steps=25) for seed in range(3)]
+    assert "went on past the policy's terminate" in outcomes, outcomes
 
 
 def test_with_only_expert_steps_it_is_the_reactive_experts_episode(server, env):

@@ -353,6 +353,18 @@ fn print_report(policy: &Policy, report: &OfflineReport, forced: &[ForcedRow]) {
         100.0 * acc.exact_within_motions,
         100.0 * acc.wrong_answers_that_lag
     );
+    let tasks: Vec<String> = acc
+        .by_task
+        .iter()
+        .map(|(task, t)| format!("{task} {:.1} % of {}", 100.0 * t.exact, t.steps))
+        .collect();
+    println!("Exact by task: {}", tasks.join("; "));
+    if !acc.top_confusions.is_empty() {
+        println!("\n| most frequent wrong answers: label | answer | steps |\n|---|---|---:|");
+        for c in &acc.top_confusions {
+            println!("| {} | {} | {} |", c.label, c.answer, c.steps);
+        }
+    }
     let first = &report.first_frames;
     println!(
         "On the {} first frames (arm at home, only the objects differ): same directions as the label {:.1} %; {} distinct answers over the tasks against {} distinct labels (a query that cannot locate the objects gives one per task)",
