@@ -165,6 +165,20 @@ if __name__ == "__main__":
 # place the hand to the millimetre, and a 6 mm rule made it bob up and down.
 TOL = 0.004
 ALIGN = 0.012
+# A policy's gripper actions are action-bin centres, half a bin off the expert's
+# -1 / 0 / +1, so a grip it holds creeps by about 0.004 a step. The expert takes a
+# grip within GRIP_TOL of an end as at that end: otherwise, judging a policy's
+# states, it would stop to "open gripper" or "close gripper" at every step. The
+# expert's own grips are exactly -1, 0 and +1, so its demonstrations are the same.
+GRIP_TOL = 0.05
+
+
+def _open(env: TabletopEnv) -> bool:
+    return env.grip <= -1 + GRIP_TOL
+
+
+def _closed(env: TabletopEnv) -> bool:
+    return env.grip >= 1 - GRIP_TOL
 
 
 def _move(env: TabletopEnv, target, grip: float = HOLD, speed: float = 1.0) -> np.ndarray:
@@ -212,12 +226,12 @@ def _reactive_pick_and_carry(env: TabletopEnv, name: str, dest_xy=None) -> np.nd
         return _grip_only(OPEN) if move is None else move
     if dest_xy is not None and np.linalg.norm(p[:2] - dest_xy) < 0.03 and p[2] < 0.05:
         # Released at the destination: open fully, back off upward, stop.
-        if env.grip > -1:
+        if not _open(env):
             return _grip_only(OPEN)
         return _terminate() if hand[2] >= 0.15 - TOL else _move(env, [hand[0], hand[1], 0.15])
-    if env.grip >= 1 and hand[2] < 0.12 - TOL:
+    if _closed(env) and hand[2] < 0.12 - TOL:
         return _move(env, [hand[0], hand[1], 0.12], grip=OPEN)  # closed on nothing: back up, reopen
-    grip = OPEN if env.grip > -1 else HOLD
+    grip = HOLD if _open(env) else OPEN
     move = _descend_onto(env, p[:2], above=0.12, low=GRASP_Z, grip=grip)
     return _grip_only(CLOSE) if move is None else move
 
@@ -228,7 +242,7 @@ def _reactive_push_left(env: TabletopEnv, target: float = 0.11) -> np.ndarray:
     hand = env.hand_pos
     if p[1] - start[1] >= target:
         return _terminate() if hand[2] >= 0.12 - TOL else _move(env, [hand[0], hand[1], 0.12])
-    if env.grip < 1:
+    if not _closed(env):
         return _grip_only(CLOSE)
     if hand[2] < 0.09 and abs(hand[0] - p[0]) < ALIGN and p[1] - 0.08 < hand[1] < p[1]:
         return _move(env, [p[0], start[1] + target + 0.025, PUSH_Z], speed=0.3)
@@ -243,7 +257,7 @@ def _reactive_push_left(env: TabletopEnv, target: float = 0.11) -> np.ndarray:
 def _reactive_knock(env: TabletopEnv) -> np.ndarray:
     if env.object_up("blue_cylinder")[2] < 0.5:
         return _terminate()
-    if env.grip < 1:
+    if not _closed(env):
         return _grip_only(CLOSE)
     p = env.object_pos("blue_cylinder")
     hand = env.hand_pos

@@ -173,6 +173,20 @@ def test_the_reactive_expert_recovers_from_a_detour(env):
     assert env.success()
 
 
+@pytest.mark.parametrize("task, grip", [("pick the red cube", -0.996), ("push the red cube left", 0.992), ("knock the blue cylinder over", 0.992)])
+def test_the_reactive_expert_takes_a_crept_grip_as_open_or_closed(env, task, grip):
+    # A policy's "hold" is half an action bin off 0, so the grip it holds creeps.
+    from rth_client.experts import expert_action_now
+
+    env.reset(task, seed=1)
+    if grip > 0:
+        env.step(act(gripper=1.0))  # from open (-1) to half closed (0)
+    env.step(act(gripper=grip - env.grip))  # to just short of the end
+    assert np.isclose(env.grip, grip)
+    a = expert_action_now(env)
+    assert a[7] == 0.0 and np.any(a[1:4] != 0), f"the expert moves the arm with the grip held, not {a}"
+
+
 def test_even_steps_split_the_way_without_a_final_sliver():
     limit = np.array([0.05, 0.05, 0.05])
     delta = np.array([0.153, -0.02, 0.0])
