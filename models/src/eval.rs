@@ -230,7 +230,7 @@ fn most_frequent(wrong: &[(&str, &str)], n: usize) -> Vec<Confusion> {
         *counts.entry(pair).or_default() += 1;
     }
     let mut pairs: Vec<_> = counts.into_iter().collect();
-    pairs.sort_by(|a, b| b.1.cmp(&a.1));
+    pairs.sort_by_key(|&(_, steps)| std::cmp::Reverse(steps));
     pairs
         .into_iter()
         .take(n)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import time
+
 import numpy as np
 
 from .experts import ExpertEpisode
@@ -37,12 +38,13 @@ class PolicyInTheLoop:
         self.mode = mode or default_mode(self.info)
         self.action_names = [d.name for d in self.info.action_space]
 
-    def describe(self) -> str:
+    def describe(self, expert: str) -> str:
+        """The dataset's `source`, with `expert` naming the labeling expert."""
         trained = "" if self.info.trained else " UNTRAINED"
         return (
             f"states visited by the served policy (checkpoint {self.info.name}{trained}, {self.mode} mode, lockstep), "
-            f"the expert's action executed on {self.expert_share:.0%} of steps; recorded actions are the reactive expert's "
-            "(rth_client.experts.expert_action_now) at each state (DAgger)"
+            f"the expert's action executed on {self.expert_share:.0%} of steps; recorded actions are those of the "
+            f"{expert} at each state (DAgger)"
         )
 
     def run(self, env, task: str, seed: int, max_steps: int) -> ExpertEpisode:

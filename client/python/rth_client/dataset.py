@@ -235,7 +235,7 @@ def collect(
         "total_episodes": len(episodes),
         "total_frames": total_frames,
         "chunks": chunks,
-        "source": policy.describe() if policy is not None else environment.experts[expert] + _perturbation_note(perturbation),
+        "source": policy.describe(environment.experts[expert]) if policy is not None else environment.experts[expert] + _perturbation_note(perturbation),
         "labeler": labeler.description,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }

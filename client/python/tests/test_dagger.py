@@ -78,6 +78,7 @@ def test_a_dagger_collection_says_what_drove_it(server, tmp_path, rth_models_bin
     assert policy.mode == "async", "the shipped checkpoint's default mode"
     assert "states visited by the served policy (checkpoint rth-tabletop, async mode" in info["source"]
     assert "50% of steps" in info["source"] and "DAgger" in info["source"]
+    assert "recorded actions are those of the reactive experts (rth_client.experts.expert_action_now)" in info["source"]
     assert info["keep_failed_episodes"] is True, "the expert labeled every state"
     assert 2 <= len(frames) == info["total_frames"] <= 20
 
