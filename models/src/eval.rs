@@ -335,7 +335,7 @@ pub fn offline_report(
     let prev: Vec<usize> = idx.iter().map(|&i| previous_step(examples, i)).collect();
     let predicted_before = predict_motions(rth, examples, &prev)?;
     let (mut exact, mut dom, mut changes, mut label_changes) = (0usize, 0usize, 0usize, 0usize);
-    let (mut exact_at_transitions, mut wrong, mut lagging) = (0usize, 0usize, 0usize);
+    let (mut exact_at_transitions, mut lagging) = (0usize, 0usize);
     let mut wrong_pairs: Vec<(&str, &str)> = vec![];
     let mut by_task: BTreeMap<String, (usize, usize)> = BTreeMap::new();
     let motion_target = rth.motion_target();
@@ -350,7 +350,6 @@ pub fn offline_report(
         let transition = earlier != want;
         exact += (p == want) as usize;
         exact_at_transitions += (transition && p == want) as usize;
-        wrong += (p != want) as usize;
         if p != want {
             wrong_pairs.push((want.as_str(), p.as_str()));
         }
@@ -379,7 +378,7 @@ pub fn offline_report(
             label_changes_between_frames: label_changes as f64 / n,
             exact_at_transitions: share(exact_at_transitions, label_changes),
             exact_within_motions: share(exact - exact_at_transitions, idx.len() - label_changes),
-            wrong_answers_that_lag: share(lagging, wrong),
+            wrong_answers_that_lag: share(lagging, wrong_pairs.len()),
             by_task: by_task
                 .into_iter()
                 .map(|(task, (steps, right))| {
