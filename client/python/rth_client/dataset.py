@@ -295,7 +295,7 @@ def main(argv=None) -> int:
     ap.add_argument("--server", help="label with this server's Label call (host:port) instead of `rth-models label`")
     ap.add_argument("--checkpoint", help="checkpoint directory for `rth-models label` (default: the committed tabletop one); its action space picks the environment")
     ap.add_argument("--overwrite", action="store_true", help="replace what --out holds")
-    ap.add_argument("--expert", choices=sorted({x for e in ENVIRONMENTS.values() for x in e.experts}), help="which experts demonstrate (default: tabletop scripted, Meta-World its own policies, which are reactive)")
+    ap.add_argument("--expert", choices=sorted({x for e in ENVIRONMENTS.values() for x in e.experts}), help="which experts demonstrate (default: tabletop scripted, Meta-World its own policies, which are reactive; with --policy, the reactive expert labels)")
     ap.add_argument("--perturb-scale", type=float, default=0.0, help="reactive expert: noise on executed x/y/z moves, in speed limits")
     ap.add_argument("--perturb-prob", type=float, default=0.0, help="reactive expert: share of steps perturbed")
     ap.add_argument("--policy", help="DAgger: the served policy at this gRPC address (host:port) drives, and the reactive expert's action at each state it visits is recorded")
