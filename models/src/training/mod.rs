@@ -442,7 +442,7 @@ impl Trainer {
             _ => "its datasets",
         };
         config.training = format!(
-            "TRAINED by `rth-models train` ({objective}) on {} scripted-expert steps of {simulator}{from}; weights of step {} of {}",
+            "TRAINED by `rth-models train` ({objective}) on {} expert-labeled steps of {simulator}{from}; weights of step {} of {}",
             examples.all.len(),
             state.best_step,
             self.opts.steps
