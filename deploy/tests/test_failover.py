@@ -22,7 +22,7 @@ import websockets.sync.client
 
 from rth_client.client import RthClient, TlsFiles, pb
 from rth_client.sim import HOME_STATE, TabletopEnv
-from rth_client.testing import free_port, running_server, tls_server_args, write_test_pki
+from rth_client.testing import free_ports, running_server, tls_server_args, write_test_pki
 
 DEPLOY = Path(__file__).resolve().parents[1]
 TASK = "pick the red cube"
@@ -103,7 +103,7 @@ def test_sessions_stick_to_a_replica_and_fail_over_with_their_state(tmp_path, tr
     (tmp_path / "b").mkdir()
     with running_server(tmp_path / "a", server_args, tls=tls) as a, running_server(tmp_path / "b", server_args, tls=tls) as b:
         replicas = [a, b]
-        lb_grpc, lb_http = free_port(), free_port()
+        lb_grpc, lb_http = free_ports(2)
         config = nginx_config(tmp_path, lb_grpc, lb_http, replicas, pki)
         proxy = subprocess.Popen([nginx, "-c", str(config), "-e", str(tmp_path / "error.log")], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         robot = RthClient(f"127.0.0.1:{lb_grpc}", tls=tls)

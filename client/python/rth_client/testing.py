@@ -11,10 +11,26 @@ from pathlib import Path
 from .binaries import find_binary
 
 
+def free_ports(count: int) -> list[int]:
+    """`count` distinct loopback ports that were free a moment ago: all are held
+    open together while chosen, so two of them are never the same port."""
+    sockets = [socket.socket() for _ in range(count)]
+    try:
+        for s in sockets:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
+
+
+# A chosen port can be taken (by another process's outgoing connection) before the
+# server binds it; the server then exits naming the listener it could not bind.
+START_ATTEMPTS = 3
 
 
 def server_binary() -> Path:
@@ -55,32 +71,57 @@ def running_server(workdir: Path, extra_args: tuple[str, ...] = (), ready_timeou
     The server's log goes to workdir/server.log; corrections to workdir/corrections.rthc."""
     from .client import RthClient
 
-    grpc_port, http_port = free_port(), free_port()
-    log = open(Path(workdir) / "server.log", "wb")
-    args = [str(server_binary()), "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", f"127.0.0.1:{http_port}"]
-    args += ["--corrections", str(Path(workdir) / "corrections.rthc"), *extra_args]
-    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
-    client = RthClient(f"127.0.0.1:{grpc_port}", token=token, tls=tls)
-    client.http_url = f"{'https' if tls else 'http'}://127.0.0.1:{http_port}"
-    client.process = proc
+    for attempt in range(1, START_ATTEMPTS + 1):
+        grpc_port, http_port = free_ports(2)
+        log = open(Path(workdir) / "server.log", "wb")
+        args = [str(server_binary()), "--grpc-addr", f"127.0.0.1:{grpc_port}", "--http-addr", f"127.0.0.1:{http_port}"]
+        args += ["--corrections", str(Path(workdir) / "corrections.rthc"), *extra_args]
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
+        client = RthClient(f"127.0.0.1:{grpc_port}", token=token, tls=tls)
+        client.http_url = f"{'https' if tls else 'http'}://127.0.0.1:{http_port}"
+        client.process = proc
+        try:
+            _wait_until_serving(client, proc, Path(workdir) / "server.log", ready_timeout)
+        except PortTaken:
+            _stop(client, proc, log)
+            if attempt == START_ATTEMPTS:
+                raise RuntimeError(f"rth-server could not bind its ports {START_ATTEMPTS} times; see {workdir}/server.log")
+            continue
+        except BaseException:
+            _stop(client, proc, log)
+            raise
+        break
     try:
-        deadline = time.time() + ready_timeout
-        while True:
-            try:
-                client.model_info()
-                break
-            except Exception:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"rth-server exited with {proc.returncode}; see {workdir}/server.log")
-                if time.time() > deadline:
-                    raise
-                time.sleep(0.2)
         yield client
     finally:
-        client.close()
-        proc.terminate()
+        _stop(client, proc, log)
+
+
+class PortTaken(Exception):
+    """The server exited because a port chosen for it was taken meanwhile."""
+
+
+def _wait_until_serving(client, proc: subprocess.Popen, log_path: Path, ready_timeout: float) -> None:
+    deadline = time.time() + ready_timeout
+    while True:
         try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+            client.model_info()
+            return
+        except Exception:
+            if proc.poll() is not None:
+                if "Address already in use" in log_path.read_text(errors="replace"):
+                    raise PortTaken() from None
+                raise RuntimeError(f"rth-server exited with {proc.returncode}; see {log_path}")
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def _stop(client, proc: subprocess.Popen, log) -> None:
+    client.close()
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    log.close()

@@ -128,3 +128,29 @@ def test_grpc_protocol_violations_are_the_clients_fault_not_internal(tmp_path):
         assert after["unsupported_media_type"] - before["unsupported_media_type"] == 1
         assert after["internal"] == before["internal"]
         client.model_info()
+
+
+def test_a_test_server_retries_when_a_chosen_port_was_taken_meanwhile(tmp_path, monkeypatch):
+    import socket
+
+    from rth_client import testing
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    choices = [[taken.getsockname()[1], testing.free_port()]]
+    real_free_ports = testing.free_ports
+    monkeypatch.setattr(testing, "free_ports", lambda count: choices.pop() if choices else real_free_ports(count))
+    try:
+        with running_server(tmp_path) as client:
+            assert client.model_info().trained
+            assert client.target != f"127.0.0.1:{taken.getsockname()[1]}"
+    finally:
+        taken.close()
+    assert choices == []
+
+
+def test_a_test_server_that_fails_for_another_reason_is_not_retried(tmp_path):
+    with pytest.raises(RuntimeError, match="exited with 2"):
+        with running_server(tmp_path, ("--checkpoint", str(tmp_path / "missing"))):
+            pass
