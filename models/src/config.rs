@@ -345,6 +345,10 @@ pub struct TrainingRun {
     /// labeled motion (`--motion-jitter`), the answer of a lagging query.
     #[serde(default, skip_serializing_if = "is_zero_f64")]
     pub motion_jitter: f64,
+    /// Weight of the auxiliary loss that regressed the recorded object
+    /// positions from the keypoints (`--object-loss`; training only).
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub object_loss: f64,
     /// The trained checkpoint this run started from (`rth-models train --init`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initialized_from: Option<Box<ParentCheckpoint>>,

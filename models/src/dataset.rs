@@ -5,7 +5,9 @@
 //! <root>/meta/info.json        format, fps, image size, action/state names, tasks, counts, chunks
 //! <root>/meta/episodes.jsonl   one JSON object per episode
 //! <root>/data/chunk-NNN.parquet one row per step: episode_index, frame_index, task,
-//!                              image (PNG), state, action, motion, done
+//!                              image (PNG), state, action, motion, done, and
+//!                              where info.json has object_position_names,
+//!                              objects (the objects' positions, for training only)
 //! ```
 //!
 //! Every check names the file, row and column that failed it.
@@ -32,6 +34,7 @@ const COLUMNS: [&str; 8] = [
     "motion",
     "done",
 ];
+const OBJECTS_COLUMN: &str = "objects";
 
 #[derive(Debug, Clone, Deserialize, Serialize)]
 pub struct DatasetInfo {
@@ -54,6 +57,11 @@ pub struct DatasetInfo {
     /// demonstration teaches failure, so other datasets leave this false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub keep_failed_episodes: bool,
+    /// What each step's `objects` column holds, where the simulator knew where
+    /// the objects were (empty: the dataset has no such column). Training may
+    /// supervise with it; a policy never reads it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub object_position_names: Vec<String>,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -77,6 +85,9 @@ pub struct DatasetStep {
     pub action: Vec<f32>,
     pub motion: String,
     pub done: bool,
+    /// The objects' positions at the frame (`object_position_names`; empty
+    /// where the dataset has none).
+    pub objects: Vec<f32>,
 }
 
 impl DatasetStep {
@@ -128,6 +139,31 @@ fn read_text(path: &Path) -> Result<String> {
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// Row `n`'s list column at `column` (named `name`): exactly `expected` finite floats.
+fn float_list(
+    path: &Path,
+    n: usize,
+    row: &Row,
+    column: usize,
+    name: &str,
+    expected: usize,
+) -> Result<Vec<f32>> {
+    let field =
+        |e: parquet::errors::ParquetError| bad(path, format!("row {n}: column {name}: {e}"));
+    let list = row.get_list(column).map_err(field)?;
+    let values = (0..list.len())
+        .map(|i| list.get_float(i))
+        .collect::<std::result::Result<Vec<f32>, _>>()
+        .map_err(field)?;
+    if values.len() != expected || values.iter().any(|v| !v.is_finite()) {
+        return Err(bad(
+            path,
+            format!("row {n}: column {name}: expected {expected} finite values, got {values:?}"),
+        ));
+    }
+    Ok(values)
 }
 
 impl Dataset {
@@ -242,11 +278,39 @@ impl Dataset {
                 .position(|f| f == column)
                 .ok_or_else(|| bad(&path, format!("missing column {column}")))?;
         }
+        let objects = if self.info.object_position_names.is_empty() {
+            None
+        } else {
+            Some(
+                fields
+                    .iter()
+                    .position(|f| f == OBJECTS_COLUMN)
+                    .ok_or_else(|| {
+                        bad(
+                            &path,
+                            format!(
+                                "missing column {OBJECTS_COLUMN} (info.json has object_position_names)"
+                            ),
+                        )
+                    })?,
+            )
+        };
         let rows = reader.get_row_iter(None).map_err(|e| bad(&path, e))?;
         let mut steps = Vec::new();
         for (n, row) in rows.enumerate() {
             let row = row.map_err(|e| bad(&path, format!("row {n}: {e}")))?;
-            steps.push(self.step_from_row(&path, n, &row, &index)?);
+            let mut step = self.step_from_row(&path, n, &row, &index)?;
+            if let Some(column) = objects {
+                step.objects = float_list(
+                    &path,
+                    n,
+                    &row,
+                    column,
+                    OBJECTS_COLUMN,
+                    self.info.object_position_names.len(),
+                )?;
+            }
+            steps.push(step);
         }
         Ok(steps)
     }
@@ -261,22 +325,8 @@ impl Dataset {
         let field = |col: usize, e: parquet::errors::ParquetError| {
             bad(path, format!("row {n}: column {}: {e}", COLUMNS[col]))
         };
-        let floats = |col: usize, expected: usize| -> Result<Vec<f32>> {
-            let list = row.get_list(index[col]).map_err(|e| field(col, e))?;
-            let values = (0..list.len())
-                .map(|i| list.get_float(i))
-                .collect::<std::result::Result<Vec<f32>, _>>()
-                .map_err(|e| field(col, e))?;
-            if values.len() != expected || values.iter().any(|v| !v.is_finite()) {
-                return Err(bad(
-                    path,
-                    format!(
-                        "row {n}: column {}: expected {expected} finite values, got {values:?}",
-                        COLUMNS[col]
-                    ),
-                ));
-            }
-            Ok(values)
+        let floats = |col: usize, expected: usize| {
+            float_list(path, n, row, index[col], COLUMNS[col], expected)
         };
         let index_of = |col: usize| -> Result<u64> {
             let v = row.get_long(index[col]).map_err(|e| field(col, e))?;
@@ -296,6 +346,7 @@ impl Dataset {
             action: floats(5, self.info.action_names.len())?,
             motion: row.get_string(index[6]).map_err(|e| field(6, e))?.clone(),
             done: row.get_bool(index[7]).map_err(|e| field(7, e))?,
+            objects: vec![],
         })
     }
 

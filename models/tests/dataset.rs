@@ -64,6 +64,44 @@ fn the_fixture_reads_back_with_every_column() {
 }
 
 #[test]
+fn object_positions_read_back_where_the_collector_recorded_them() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dataset-objects-tiny");
+    let dataset = Dataset::open(&dir).unwrap();
+    let names = &dataset.info.object_position_names;
+    assert_eq!(names.len(), 12);
+    assert_eq!(
+        (names[0].as_str(), names[11].as_str()),
+        ("red_cube_x", "blue_cylinder_z")
+    );
+    dataset.validate().unwrap();
+    for step in dataset.steps() {
+        let objects = step.unwrap().objects;
+        assert_eq!(objects.len(), 12);
+        // Every object starts on the table, within the reset's ±0.12 m square.
+        for xyz in objects.chunks(3) {
+            assert!(xyz[0].abs() <= 0.13 && xyz[1].abs() <= 0.13, "{objects:?}");
+            assert!((0.0..0.06).contains(&xyz[2]), "{objects:?}");
+        }
+    }
+    // A dataset that records none leaves the field empty.
+    let old = Dataset::open(fixture()).unwrap();
+    assert!(old.info.object_position_names.is_empty());
+    assert!(old.steps().all(|s| s.unwrap().objects.is_empty()));
+}
+
+#[test]
+fn object_position_names_without_the_column_are_an_error() {
+    let dir = copy_fixture();
+    edit(
+        &dir.path().join("meta/info.json"),
+        "\"tasks\"",
+        "\"object_position_names\": [\"red_cube_x\"],\n  \"tasks\"",
+    );
+    let err = open_and_validate_error(dir.path());
+    assert!(err.contains("missing column objects"), "{err}");
+}
+
+#[test]
 fn motions_in_the_fixture_are_the_rust_labelers() {
     let policy = rth_models::load_policy_dir(
         Path::new(rth_models::DEFAULT_CHECKPOINT_DIR),

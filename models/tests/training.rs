@@ -201,6 +201,7 @@ mod runs {
             action_delay: 0,
             motion_target: MotionTarget::Next,
             motion_jitter: 0.0,
+            object_loss: 0.0,
             resume: false,
             init: None,
             corrections: vec![],
@@ -628,6 +629,113 @@ mod runs {
             diff < 1e-4,
             "the parent's weights carry over, off by {diff}"
         );
+    }
+
+    fn object_fixture() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dataset-objects-tiny")
+    }
+
+    fn object_options(out: &Path, steps: u64) -> TrainOptions {
+        TrainOptions {
+            datasets: vec![object_fixture()],
+            keypoints: 4,
+            object_loss: 1.0,
+            // The head starts at zero and Adam moves it about the learning rate
+            // a step: a short run needs a large one to get anywhere.
+            peak_lr: 2e-2,
+            ..options(out, steps, false)
+        }
+    }
+
+    #[test]
+    fn the_object_loss_trains_a_head_the_served_checkpoint_does_not_carry() {
+        let out = tempfile::tempdir().unwrap();
+        train(
+            object_options(out.path(), 30),
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        let log = read_log(&out.path().join(LOG_FILE)).unwrap();
+        let losses: Vec<f64> = log.iter().map(|l| l.object_loss.unwrap()).collect();
+        let (first, last) = (mean(&losses[..4]), mean(&losses[26..]));
+        assert!(
+            last < 0.5 * first,
+            "object loss went from {first} to {last}"
+        );
+        // The total includes it, weighted.
+        let line = &log[0];
+        let parts = line.action_loss + line.motion_loss.unwrap() + losses[0];
+        assert!((line.loss - parts).abs() < 1e-3 * parts, "{line:?}");
+
+        // The served checkpoint loads (it has no tensor the model does not use)
+        // and records the weight; the head is kept for --resume only.
+        let policy = load_policy_dir(&out.path().join(BEST_DIR), &Device::Cpu).unwrap();
+        assert_eq!(policy.config.training_run.unwrap().object_loss, 1.0);
+        assert!(out
+            .path()
+            .join(LAST_DIR)
+            .join(rth_models::training::objects::OBJECT_HEAD_FILE)
+            .is_file());
+        let resumed = train(
+            TrainOptions {
+                resume: true,
+                ..object_options(out.path(), 34)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(resumed.last_step, 34);
+        let log = read_log(&out.path().join(LOG_FILE)).unwrap();
+        let resumed_loss = log[30].object_loss.unwrap();
+        assert!(
+            resumed_loss < 0.5 * first,
+            "the head restarted: {resumed_loss} vs {first}"
+        );
+    }
+
+    #[test]
+    fn the_object_loss_needs_keypoints_and_recorded_positions() {
+        let out = tempfile::tempdir().unwrap();
+        let err = train(
+            TrainOptions {
+                keypoints: 0,
+                ..object_options(out.path(), 2)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("--keypoints"), "{err}");
+        let err = train(
+            TrainOptions {
+                datasets: vec![object_fixture(), fixture()],
+                ..object_options(out.path(), 2)
+            },
+            &AtomicBool::new(false),
+            |_| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("dataset-tiny") && err.contains("no object_position_names"),
+            "{err}"
+        );
+        for weight in [-1.0, f64::NAN] {
+            let err = train(
+                TrainOptions {
+                    object_loss: weight,
+                    ..object_options(out.path(), 2)
+                },
+                &AtomicBool::new(false),
+                |_| {},
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(err.contains("object_loss"), "{err}");
+        }
     }
 
     #[test]

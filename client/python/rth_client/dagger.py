@@ -53,19 +53,18 @@ class PolicyInTheLoop:
         rng = np.random.default_rng([seed, 0xDA66E5])
         session = f"rth-collect-dagger-{os.getpid()}-{seed}"
         episode_id = f"dagger-{seed}-{time.time_ns()}"
-        frames = [env.reset(task, seed)]
-        states, actions = [], []
-        while len(actions) < max_steps:
-            state = env.proprio()
+        ep = ExpertEpisode(task, seed, False, [], [env.reset(task, seed)], [])
+        while len(ep.actions) < max_steps:
             expert = np.asarray(env.expert_action(), dtype=np.float64)
-            policy = self.client.step(frames[-1], task, session, episode_id, mode=self.mode, state=state).action
+            state = ep.observe(env)
+            policy = self.client.step(ep.frames[-1], task, session, episode_id, mode=self.mode, state=state).action
             # A terminate the expert would not give is a mistake like any other:
             # recorded with the expert's action, which runs in its place.
             expert_moves = rng.random() < self.expert_share or expert[0] >= 0.5 or policy[0] >= 0.5
             executed = expert if expert_moves else np.asarray(policy, dtype=np.float64)
-            states.append(state)
-            actions.append(expert)
-            frames.append(env.step(executed))
+            ep.actions.append(expert)
+            ep.frames.append(env.step(executed))
             if expert[0] >= 0.5:
                 break
-        return ExpertEpisode(task, seed, env.success(), actions, frames, states)
+        ep.success = env.success()
+        return ep

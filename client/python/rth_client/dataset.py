@@ -12,7 +12,11 @@ layout (Parquet with PNG frames), which rth-models reads in Rust.
                                 frame_index (int64), task (string), image
                                 (binary, PNG RGB8), state (list<float32>),
                                 action (list<float32>), motion (string),
-                                done (bool, the episode's last step)
+                                done (bool, the episode's last step), and
+                                where the simulator knows them, objects
+                                (list<float32>: the objects' positions,
+                                info.json's object_position_names; for
+                                training only, never a policy input)
 
 Row t of an episode holds the frame and state the robot saw before action t.
 Motions come from the Rust labeler (`rth-models label`, or a server's Label
@@ -107,10 +111,15 @@ class ServerLabeler:
 
 
 # -- writing ----------------------------------------------------------------
-def _frames_table(episode_index: int, ep, motions: list[str]):
+def _frames_table(episode_index: int, ep, motions: list[str], object_position_names: list[str]):
     import pyarrow as pa
 
     n = len(ep.actions)
+    objects = {}
+    if object_position_names:
+        if len(ep.objects) != n or any(len(o) != len(object_position_names) for o in ep.objects):
+            raise ValueError(f"episode {episode_index}: {len(ep.objects)} object-position records for {n} steps, each of {len(object_position_names)} values expected")
+        objects["objects"] = pa.array([o.astype(np.float32) for o in ep.objects], pa.list_(pa.float32()))
     return pa.table(
         {
             "episode_index": pa.array([episode_index] * n, pa.int64()),
@@ -121,6 +130,7 @@ def _frames_table(episode_index: int, ep, motions: list[str]):
             "action": pa.array([a.astype(np.float32) for a in ep.actions], pa.list_(pa.float32())),
             "motion": pa.array(motions, pa.string()),
             "done": pa.array([i == n - 1 for i in range(n)], pa.bool_()),
+            **objects,
         }
     )
 
@@ -211,7 +221,7 @@ def collect(
         else:
             ep = run_expert(env, task, ep_seed, max_steps=max_steps)
         motions = labeler.label(ep.actions)
-        pending.append(_frames_table(index, ep, motions))
+        pending.append(_frames_table(index, ep, motions, environment.object_position_names))
         episodes.append({"episode_index": index, "task": task, "seed": ep_seed, "length": len(ep.actions), "success": bool(ep.success), "chunk": len(chunks)})
         total_frames += len(ep.actions)
         wins += ep.success
@@ -231,6 +241,7 @@ def collect(
         "image_encoding": "png",
         "action_names": environment.action_names,
         "state_names": environment.state_names,
+        **({"object_position_names": environment.object_position_names} if environment.object_position_names else {}),
         "tasks": tasks,
         "total_episodes": len(episodes),
         "total_frames": total_frames,

@@ -6,7 +6,7 @@ server finds the right one by itself; `--env` only has to agree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -30,6 +30,8 @@ class Environment:
     action_low: np.ndarray
     action_high: np.ndarray
     _make: Callable[[int], Any]
+    # What the simulator's object_positions() returns, named; empty where it has none.
+    object_position_names: list[str] = field(default_factory=list)
 
     @property
     def speed_limit(self) -> np.ndarray:
@@ -64,6 +66,7 @@ TABLETOP = Environment(
     action_low=sim.ACTION_LOW,
     action_high=sim.ACTION_HIGH,
     _make=lambda size: sim.TabletopEnv(image_size=size),
+    object_position_names=sim.OBJECT_POSITION_NAMES,
 )
 
 METAWORLD = Environment(

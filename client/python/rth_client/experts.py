@@ -10,7 +10,7 @@ of what the scene shows (waits last until the scene changes)."""
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -110,7 +110,9 @@ def expert_actions(env: TabletopEnv):
 
 @dataclass
 class ExpertEpisode:
-    """frames[t] and states[t] are what the robot saw before actions[t]; frames has one more."""
+    """frames[t] and states[t] are what the robot saw before actions[t]; frames has
+    one more. objects[t], where the simulator has `object_positions()`, is where
+    the objects were at frame t (empty otherwise)."""
 
     task: str
     seed: int
@@ -118,20 +120,29 @@ class ExpertEpisode:
     actions: list[np.ndarray]
     frames: list[np.ndarray]
     states: list[np.ndarray]
+    objects: list[np.ndarray] = field(default_factory=list)
+
+    def observe(self, env) -> np.ndarray:
+        """Records the robot state and the objects' positions before the next
+        action; returns the state."""
+        state = env.proprio()
+        self.states.append(state)
+        if hasattr(env, "object_positions"):
+            self.objects.append(env.object_positions())
+        return state
 
 
 def run_expert(env: TabletopEnv, task: str, seed: int, max_steps: int = 80) -> ExpertEpisode:
     """Runs one episode of the task's scripted expert."""
-    frames = [env.reset(task, seed)]
-    states = []
-    actions = []
+    ep = ExpertEpisode(task, seed, False, [], [env.reset(task, seed)], [])
     for a in expert_actions(env):
-        states.append(env.proprio())
-        actions.append(a)
-        frames.append(env.step(a))
-        if a[0] >= 0.5 or len(actions) >= max_steps:
+        ep.observe(env)
+        ep.actions.append(a)
+        ep.frames.append(env.step(a))
+        if a[0] >= 0.5 or len(ep.actions) >= max_steps:
             break
-    return ExpertEpisode(task, seed, env.success(), actions, frames, states)
+    ep.success = env.success()
+    return ep
 
 
 @friendly_errors
@@ -320,13 +331,13 @@ def run_reactive_expert(
     optionally perturbed (the noise is seeded by the episode's seed, so a
     dataset is reproducible)."""
     rng = np.random.default_rng([seed, 0x5EED])
-    frames = [env.reset(task, seed)]
-    states, actions = [], []
-    while len(actions) < max_steps:
+    ep = ExpertEpisode(task, seed, False, [], [env.reset(task, seed)], [])
+    while len(ep.actions) < max_steps:
         a = env.expert_action()
-        states.append(env.proprio())
-        actions.append(a)
-        frames.append(env.step(perturbation.apply(a, rng, speed_limit)))
+        ep.observe(env)
+        ep.actions.append(a)
+        ep.frames.append(env.step(perturbation.apply(a, rng, speed_limit)))
         if a[0] >= 0.5:
             break
-    return ExpertEpisode(task, seed, env.success(), actions, frames, states)
+    ep.success = env.success()
+    return ep

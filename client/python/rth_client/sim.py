@@ -42,6 +42,8 @@ OBJECTS = {
     "blue_cube": ("box", "0.02 0.02 0.02", "0.1 0.2 0.85 1"),
     "blue_cylinder": ("cylinder", "0.018 0.045", "0.2 0.3 0.9 1"),
 }
+# What `TabletopEnv.object_positions()` returns, in order: every object's centre.
+OBJECT_POSITION_NAMES = [f"{name}_{axis}" for name in OBJECTS for axis in "xyz"]
 
 
 def scene_xml(image_size: int) -> str:
@@ -141,6 +143,12 @@ class TabletopEnv:
     # -- state -----------------------------------------------------------
     def object_pos(self, name: str) -> np.ndarray:
         return self.data.body(name).xpos.copy()
+
+    def object_positions(self) -> np.ndarray:
+        """Every object's centre, flattened as `OBJECT_POSITION_NAMES` names them:
+        what a dataset records beside each frame, for training to supervise
+        where the objects are (the policy itself never sees it)."""
+        return np.concatenate([self.object_pos(name) for name in OBJECTS])
 
     def object_up(self, name: str) -> np.ndarray:
         """The object's local z axis in world coordinates."""

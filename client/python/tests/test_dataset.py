@@ -8,7 +8,7 @@ import pytest
 
 from rth_client import dataset
 from rth_client.experts import run_expert
-from rth_client.sim import TabletopEnv
+from rth_client.sim import OBJECT_POSITION_NAMES, TabletopEnv
 
 TASKS = ["pick the red cube", "knock the blue cylinder over"]
 
@@ -42,6 +42,13 @@ def test_collection_round_trips_in_python(collected):
         assert np.array_equal(row["image"], frame), "PNG frames are lossless"
         assert np.allclose(row["state"], state) and np.allclose(row["action"], action)
     assert [r["done"] for r in recorded] == [False] * (len(recorded) - 1) + [True]
+    # Where the objects were at each frame, for training only: the knocked
+    # cylinder (values 9..11) moves during the episode, the far red cube does not.
+    assert info["object_position_names"] == OBJECT_POSITION_NAMES
+    assert len(expert.objects) == len(recorded)
+    for row, objects in zip(recorded, expert.objects):
+        assert np.allclose(row["objects"], objects)
+    assert not np.allclose(recorded[0]["objects"][9:12], recorded[-1]["objects"][9:12], atol=0.005)
 
 
 def test_the_rust_reader_agrees(collected, rth_models_bin):

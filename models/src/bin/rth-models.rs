@@ -246,6 +246,12 @@ struct TrainArgs {
     /// the checkpoint.
     #[arg(long, default_value_t = 0.0)]
     motion_jitter: f64,
+    /// Weight of an auxiliary loss that regresses where the objects are (the
+    /// datasets' `objects` column) from the keypoints, teaching them to find
+    /// the objects; 0 leaves it out. Needs keypoints; training only (the
+    /// served checkpoint does not change shape). Recorded in the checkpoint.
+    #[arg(long, default_value_t = 0.0)]
+    object_loss: f64,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,

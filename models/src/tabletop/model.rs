@@ -722,6 +722,18 @@ impl RthModel {
         self.stats.snapshot()
     }
 
+    /// The spatial-softmax keypoints `[B, K, 2]` (x, y in [-1, 1]) of a batch
+    /// of frames `[B, 3, S, S]`, the same ones the keypoint token embeds; None
+    /// for a model without keypoints. Training supervises them with where the
+    /// objects are (`rth-models train --object-loss`).
+    pub fn keypoint_coordinates(&self, pixels: &Tensor) -> Result<Option<Tensor>> {
+        let Some(keypoints) = &self.keypoint_token else {
+            return Ok(None);
+        };
+        let centered = pixels.broadcast_sub(&self.pixel_mean)?;
+        Ok(Some(keypoints.coordinates(&centered, self.kernels)?))
+    }
+
     /// `[B, 3, S, S]` → `[B, N, 3·P·P]` patches in row-major patch order.
     fn patchify(&self, pixels: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = pixels.dims4()?;

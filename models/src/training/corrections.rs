@@ -242,6 +242,7 @@ fn example(
         frame_index: m.step_index as usize,
         pixels: frame_pixels(path, record, policy.config.image_size)?,
         state: m.state.clone(),
+        objects: vec![],
         action: m.action.clone(),
         action_tokens,
         motion_prompt: policy.motion_prompt(&m.task)?,

@@ -25,6 +25,9 @@ pub struct Example {
     pub pixels: Vec<u8>,
     /// The robot state the frame was seen in (the dataset's `state_names`).
     pub state: Vec<f32>,
+    /// Where the objects were at the frame (the dataset's
+    /// `object_position_names`; empty where it has none): a training target only.
+    pub objects: Vec<f32>,
     /// The action to learn: this step's, or a later step's with an action delay.
     pub action: Vec<f32>,
     /// The labeled motion of `action` (the action query's condition).
@@ -165,6 +168,7 @@ impl Examples {
                         task: step.task,
                         pixels: img.into_raw(),
                         state: step.state,
+                        objects: step.objects,
                         action_tokens: bins
                             .iter()
                             .map(|&b| policy.tokenizer.action_id(b))
@@ -287,6 +291,13 @@ impl Examples {
     ) -> Result<Vec<Tensor>> {
         idx.iter()
             .map(|&i| frame_pixels(&self.all[i].pixels, self.image_size, norm, aug, rng, device))
+            .collect()
+    }
+
+    /// The recorded object positions of the steps `idx`.
+    pub fn objects(&self, idx: &[usize]) -> Vec<&[f32]> {
+        idx.iter()
+            .map(|&i| self.all[i].objects.as_slice())
             .collect()
     }
 

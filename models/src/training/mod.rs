@@ -14,6 +14,7 @@
 pub mod corrections;
 pub mod curve;
 pub mod examples;
+pub mod objects;
 pub mod optim;
 
 use std::collections::HashMap;
@@ -45,6 +46,7 @@ use crate::vocab::PolicyTokenizer;
 use crate::ActionSpace;
 use corrections::{load_corrections, CorrectionQueries, MotionLabels};
 use examples::{Augmentation, Examples};
+use objects::{shared_object_position_names, ObjectHead, OBJECT_HEAD_FILE};
 use optim::{clip_scale, learning_rate, AdamW, AdamWConfig};
 
 pub const BEST_DIR: &str = "best";
@@ -87,6 +89,9 @@ pub struct TrainOptions {
     pub action_delay: usize,
     /// Which step's motion the motion query learns for a frame.
     pub motion_target: MotionTarget,
+    /// Weight of the auxiliary loss that regresses the recorded object
+    /// positions from the keypoints (0: none; see [`objects`]).
+    pub object_loss: f64,
     /// Share of demonstration steps whose action query is conditioned on the
     /// previous step's labeled motion, so it learns to act on the frame when
     /// an asynchronous motion query lags.
@@ -139,6 +144,9 @@ pub struct LogLine {
     pub action_loss: f64,
     /// Absent for the flat baseline.
     pub motion_loss: Option<f64>,
+    /// The object-position loss (scaled units, unweighted), with `--object-loss`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_loss: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub examples_per_sec: f64,
@@ -200,7 +208,17 @@ struct Trainer {
     train_model: RthModel,
     /// The same variables behind fused kernels, for validation decoding.
     policy: Policy,
+    /// With `--object-loss`: the head that reads object positions off the keypoints.
+    object_head: Option<ObjectHead>,
     optimizer: AdamW,
+}
+
+/// One batch's losses: the total to differentiate, and each part's value.
+struct BatchLosses {
+    total: Tensor,
+    action: f64,
+    motion: Option<f64>,
+    objects: Option<f64>,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ModelError + '_ {
@@ -217,6 +235,7 @@ impl Trainer {
         config: CheckpointConfig,
         tokenizer_json: String,
         parent: Option<Box<ParentCheckpoint>>,
+        object_outputs: usize,
     ) -> Result<Self> {
         let varmap = VarMap::new();
         {
@@ -249,6 +268,19 @@ impl Trainer {
         for fixed in [PIXEL_MEAN, STATE_MEAN, STATE_STD] {
             vars.remove(fixed);
         }
+        let object_head = if opts.object_loss > 0.0 {
+            if arch.keypoints == 0 {
+                return Err(ModelError::InvalidConfig(
+                    "--object-loss supervises the keypoints; the model has none (add --keypoints K)"
+                        .into(),
+                ));
+            }
+            let head = ObjectHead::new(arch.keypoints, object_outputs, opts.object_loss)?;
+            vars.extend(head.vars());
+            Some(head)
+        } else {
+            None
+        };
         let optimizer = AdamW::new(
             &vars,
             AdamWConfig {
@@ -264,6 +296,7 @@ impl Trainer {
             varmap,
             train_model,
             policy,
+            object_head,
             optimizer,
         })
     }
@@ -289,13 +322,10 @@ impl Trainer {
 
     /// The loss of one batch: mean cross-entropy of the action tokens, plus
     /// that of the next-motion tokens where a part trains the motion query.
-    /// Every frame's image is encoded once for all its queries. Returns
-    /// (total, action, motion).
-    fn batch_loss(
-        &self,
-        parts: &[BatchPart<'_>],
-        rng: &mut StdRng,
-    ) -> Result<(Tensor, f64, Option<f64>)> {
+    /// Every frame's image is encoded once for all its queries. With an
+    /// object head, plus its weighted loss on the frames that record object
+    /// positions.
+    fn batch_loss(&self, parts: &[BatchPart<'_>], rng: &mut StdRng) -> Result<BatchLosses> {
         let model = &self.train_model;
         let device = model.device().clone();
         let mut pixels = vec![];
@@ -311,7 +341,8 @@ impl Trainer {
             states.extend(part.examples.states(&part.steps));
         }
         let states = self.policy.state_tensor(&states, pixels.len())?;
-        let images = model.encode_images(&Tensor::stack(&pixels, 0)?, states.as_ref())?;
+        let pixels = Tensor::stack(&pixels, 0)?;
+        let images = model.encode_images(&pixels, states.as_ref())?;
         // (image, example) of every step in batch order.
         let steps: Vec<(usize, &examples::Example, &BatchPart)> = parts
             .iter()
@@ -347,13 +378,35 @@ impl Trainer {
         let (action_queries, motion_queries) = prefilled.split_at(action_targets.len());
         let bos = self.policy.tokenizer.bos;
         let action_loss = self.sequence_loss(action_queries, &action_targets, bos, &device)?;
-        let a = action_loss.to_scalar::<f32>()? as f64;
-        if motion_targets.is_empty() {
-            return Ok((action_loss, a, None));
+        let mut losses = BatchLosses {
+            action: action_loss.to_scalar::<f32>()? as f64,
+            total: action_loss,
+            motion: None,
+            objects: None,
+        };
+        if !motion_targets.is_empty() {
+            let motion_loss = self.sequence_loss(motion_queries, &motion_targets, bos, &device)?;
+            losses.motion = Some(motion_loss.to_scalar::<f32>()? as f64);
+            losses.total = (losses.total + motion_loss)?;
         }
-        let motion_loss = self.sequence_loss(motion_queries, &motion_targets, bos, &device)?;
-        let m = motion_loss.to_scalar::<f32>()? as f64;
-        Ok(((action_loss + motion_loss)?, a, Some(m)))
+        if let Some(head) = &self.object_head {
+            let objects: Vec<(usize, &[f32])> = steps
+                .iter()
+                .map(|&(k, ex, _)| (k, ex.objects.as_slice()))
+                .filter(|(_, o)| !o.is_empty())
+                .collect();
+            if let (false, Some(keypoints)) =
+                (objects.is_empty(), model.keypoint_coordinates(&pixels)?)
+            {
+                let rows: Vec<u32> = objects.iter().map(|&(k, _)| k as u32).collect();
+                let rows = Tensor::new(rows, &device)?;
+                let targets: Vec<&[f32]> = objects.iter().map(|&(_, o)| o).collect();
+                let object_loss = head.loss(&keypoints.index_select(&rows, 0)?, &targets)?;
+                losses.objects = Some(object_loss.to_scalar::<f32>()? as f64);
+                losses.total = (losses.total + (object_loss * head.weight)?)?;
+            }
+        }
+        Ok(losses)
     }
 
     /// Teacher-forced mean cross-entropy of `targets` (padded to the longest, padding masked).
@@ -463,6 +516,7 @@ impl Trainer {
             action_delay: self.opts.action_delay,
             motion_target: self.opts.motion_target,
             motion_jitter: self.opts.motion_jitter,
+            object_loss: self.opts.object_loss,
             initialized_from: self.parent.clone(),
             corrections: corrections.map(|c| c.used.clone()),
         });
@@ -689,6 +743,17 @@ pub fn train(
             opts.motion_jitter
         )));
     }
+    if !(opts.object_loss.is_finite() && opts.object_loss >= 0.0) {
+        return Err(ModelError::InvalidConfig(format!(
+            "object_loss is {}, must be a weight of at least 0",
+            opts.object_loss
+        )));
+    }
+    let object_outputs = if opts.object_loss > 0.0 {
+        shared_object_position_names(&opts.datasets)?.len()
+    } else {
+        0
+    };
     if opts.flat && (opts.motion_jitter > 0.0 || opts.motion_target != MotionTarget::Next) {
         return Err(ModelError::InvalidConfig(
             "motion_jitter and motion_target need RT-H's motion query; the flat baseline has none"
@@ -733,7 +798,17 @@ pub fn train(
                 &std::fs::read_to_string(dir.join(STATE_FILE)).map_err(io_err(dir))?,
             )
             .map_err(|e| ModelError::Checkpoint(format!("{STATE_FILE}: {e}")))?;
-            let mut trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
+            let mut trainer = Trainer::new(
+                opts.clone(),
+                weights,
+                config,
+                tokenizer_json,
+                parent,
+                object_outputs,
+            )?;
+            if let Some(head) = trainer.object_head.as_mut() {
+                head.load(&dir.join(OBJECT_HEAD_FILE))?;
+            }
             let moments = candle_core::safetensors::load(dir.join(OPTIMIZER_FILE), &Device::Cpu)?;
             trainer.optimizer.load_state(&moments, state.step)?;
             (trainer, state, true)
@@ -756,7 +831,14 @@ pub fn train(
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
             new_state = added;
-            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, parent)?;
+            let trainer = Trainer::new(
+                opts.clone(),
+                weights,
+                config,
+                tokenizer_json,
+                parent,
+                object_outputs,
+            )?;
             (trainer, fresh_state, false)
         }
         (None, None) => {
@@ -773,7 +855,14 @@ pub fn train(
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
             new_state = added;
-            let trainer = Trainer::new(opts.clone(), weights, config, tokenizer_json, None)?;
+            let trainer = Trainer::new(
+                opts.clone(),
+                weights,
+                config,
+                tokenizer_json,
+                None,
+                object_outputs,
+            )?;
             (trainer, fresh_state, false)
         }
     };
@@ -854,6 +943,9 @@ pub fn train(
                 &trainer.optimizer.state_tensors(),
                 tmp.join(OPTIMIZER_FILE),
             )?;
+            if let Some(head) = &trainer.object_head {
+                head.save(&tmp.join(OBJECT_HEAD_FILE))?;
+            }
             let text = serde_json::to_string_pretty(state).expect("state serializes");
             std::fs::write(tmp.join(STATE_FILE), text).map_err(io_err(tmp))
         })
@@ -890,7 +982,8 @@ pub fn train(
             });
         }
         let frames: usize = parts.iter().map(|p| p.steps.len()).sum();
-        let (loss, action_loss, motion_loss) = trainer.batch_loss(&parts, &mut rng)?;
+        let losses = trainer.batch_loss(&parts, &mut rng)?;
+        let loss = losses.total;
         let total = loss.to_scalar::<f32>()? as f64;
         if !total.is_finite() {
             return Err(ModelError::InvalidConfig(format!(
@@ -927,8 +1020,9 @@ pub fn train(
         let line = LogLine {
             step: state.step,
             loss: total,
-            action_loss,
-            motion_loss,
+            action_loss: losses.action,
+            motion_loss: losses.motion,
+            object_loss: losses.objects,
             lr,
             grad_norm: norm,
             examples_per_sec: rate,

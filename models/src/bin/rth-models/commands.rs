@@ -15,6 +15,7 @@ use rth_models::eval::{basic_motions, forced_motions, offline_report, ForcedRow,
 use rth_models::threads::model_thread_pool;
 use rth_models::training::corrections::{CorrectionQueries, MotionLabels};
 use rth_models::training::examples::{Augmentation, Examples};
+use rth_models::training::objects::ObjectHead;
 use rth_models::training::{curve::write_curve, read_log, train as run_training};
 use rth_models::training::{inherited_motion_target, Progress, TrainOptions, LOG_FILE};
 use rth_models::{load_policy_dir_as, Policy};
@@ -80,6 +81,7 @@ pub fn train(args: TrainArgs) -> Result<()> {
         action_delay: args.action_delay,
         motion_target,
         motion_jitter: args.motion_jitter,
+        object_loss: args.object_loss,
         resume: args.resume,
         init: args.init.clone(),
         corrections: args.corrections.clone(),
@@ -142,11 +144,17 @@ pub fn train(args: TrainArgs) -> Result<()> {
                     ));
                 }
                 let status = format!(
-                    "loss {:.4} (action {:.4}{}) lr {:.1e} {:.1} ex/s",
+                    "loss {:.4} (action {:.4}{}{}) lr {:.1e} {:.1} ex/s",
                     line.loss,
                     line.action_loss,
                     line.motion_loss
                         .map(|m| format!(", motion {m:.4}"))
+                        .unwrap_or_default(),
+                    line.object_loss
+                        .map(|o| format!(
+                            ", objects {o:.4} = {:.1} cm rms",
+                            100.0 * ObjectHead::rms_metres(o)
+                        ))
                         .unwrap_or_default(),
                     line.lr,
                     line.examples_per_sec
