@@ -62,6 +62,7 @@ def test_the_rust_reader_agrees(collected, rth_models_bin):
     for rust, py in zip(report["steps"], frames):
         assert rust["motion"] == py["motion"]
         assert np.allclose(rust["action"], py["action"]) and np.allclose(rust["state"], py["state"])
+        assert np.allclose(rust["objects"], py["objects"])
         assert rust["image"] == [info["image_size"]] * 2
     motions = {}
     for f in frames:

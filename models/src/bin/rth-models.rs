@@ -87,7 +87,7 @@ enum Command {
     /// Train a checkpoint on rth-dataset/1 directories: both RT-H queries, or
     /// the flat RT-2 baseline with --flat. Writes OUT/best (ship this), OUT/last,
     /// OUT/log.jsonl and OUT/curve.png; Ctrl-C stops with a resumable OUT/last.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Offline evaluation on held-out datasets: action MSE by motion source,
     /// motion accuracy, and the forced-motion (contextuality) table.
     Eval(EvalArgs),
@@ -294,7 +294,7 @@ fn main() -> Result<()> {
     }
     let cli = Cli::parse();
     match cli.command {
-        Command::Train(args) => commands::train(args)?,
+        Command::Train(args) => commands::train(*args)?,
         Command::Eval(args) => commands::eval(args)?,
         Command::Curve { log, out, title } => {
             let lines = rth_models::training::read_log(&log)?;
@@ -398,7 +398,7 @@ fn main() -> Result<()> {
             for step in dataset.steps().take(show) {
                 let step = step?;
                 let image = step.decode_image()?;
-                steps.push(json!({
+                let mut shown = json!({
                     "episode_index": step.episode_index,
                     "frame_index": step.frame_index,
                     "task": step.task,
@@ -407,7 +407,11 @@ fn main() -> Result<()> {
                     "state": step.state,
                     "done": step.done,
                     "image": [image.width(), image.height()],
-                }));
+                });
+                if !step.objects.is_empty() {
+                    shown["objects"] = json!(step.objects);
+                }
+                steps.push(shown);
             }
             let out = json!({
                 "format": dataset.info.format,

@@ -787,6 +787,16 @@ pub fn train(
     // Whether the weights already hold the mean frame (else it is computed
     // below), and whether the state input is new (its moments likewise).
     let mut new_state = false;
+    let new_trainer = |weights, config, tokenizer_json, parent| {
+        Trainer::new(
+            opts.clone(),
+            weights,
+            config,
+            tokenizer_json,
+            parent,
+            object_outputs,
+        )
+    };
     let (mut trainer, mut state, has_pixel_mean) = match (&resume_from, &opts.init) {
         (Some(dir), _) => {
             let (config, weights, tokenizer_json) = read_checkpoint(dir)?;
@@ -798,14 +808,7 @@ pub fn train(
                 &std::fs::read_to_string(dir.join(STATE_FILE)).map_err(io_err(dir))?,
             )
             .map_err(|e| ModelError::Checkpoint(format!("{STATE_FILE}: {e}")))?;
-            let mut trainer = Trainer::new(
-                opts.clone(),
-                weights,
-                config,
-                tokenizer_json,
-                parent,
-                object_outputs,
-            )?;
+            let mut trainer = new_trainer(weights, config, tokenizer_json, parent)?;
             if let Some(head) = trainer.object_head.as_mut() {
                 head.load(&dir.join(OBJECT_HEAD_FILE))?;
             }
@@ -831,14 +834,7 @@ pub fn train(
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
             new_state = added;
-            let trainer = Trainer::new(
-                opts.clone(),
-                weights,
-                config,
-                tokenizer_json,
-                parent,
-                object_outputs,
-            )?;
+            let trainer = new_trainer(weights, config, tokenizer_json, parent)?;
             (trainer, fresh_state, false)
         }
         (None, None) => {
@@ -855,14 +851,7 @@ pub fn train(
             ensure_pixel_mean(&mut weights, config.architecture.image_size)?;
             let (config, added) = with_added_inputs(config, &mut weights, &opts)?;
             new_state = added;
-            let trainer = Trainer::new(
-                opts.clone(),
-                weights,
-                config,
-                tokenizer_json,
-                None,
-                object_outputs,
-            )?;
+            let trainer = new_trainer(weights, config, tokenizer_json, None)?;
             (trainer, fresh_state, false)
         }
     };
